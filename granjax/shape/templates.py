@@ -1,0 +1,229 @@
+"""`GrainTemplates`: the T distinct grain shapes of a simulation, stacked and padded.
+
+A template holds everything the engine needs about one shape in its body frame
+(centroid at the origin, principal axes along the coordinate axes; SPEC G1):
+the signed-distance grid Φ, the surface nodes with quadrature weights, and the
+exact mass properties. Grains of a simulation index templates, so memory scales
+with the number of shapes, not of grains.
+
+Constructors in `granjax.shape` return a single template (T = 1); `stack`
+concatenates several into one padded batch.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import jax.numpy as jnp
+from flax import struct
+
+DEFAULT_DENSITY = 2650.0  # kg/m³ (quartz; Table 5.1 and §4.1)
+
+
+@struct.dataclass
+class GrainTemplates:
+    """A batch of T grain shapes, padded to common sizes (a pytree).
+
+    Shapes use G for the padded grid axes and M for the padded node count;
+    d = 2 or 3 is read from ``nodes.shape[-1]``. Lengths in the unit of the
+    constructor's input (SI: m), masses in kg when ``density`` is in kg/m^d.
+    """
+
+    phi: jnp.ndarray
+    """[T, *G] signed distance Φ on the grid (negative inside), length."""
+    origin: jnp.ndarray
+    """[T, d] body-frame position of grid point 0, length."""
+    spacing: jnp.ndarray
+    """[T] grid spacing h, length."""
+    grid_shape: jnp.ndarray
+    """[T, d] int32 number of valid grid points per axis (rest is padding)."""
+    nodes: jnp.ndarray
+    """[T, M, d] surface nodes in the body frame, length (ordered along the outline in 2D)."""
+    node_weight: jnp.ndarray
+    """[T, M] quadrature weight of each node: boundary length (2D) or area (3D); 0 on padding."""
+    node_mask: jnp.ndarray
+    """[T, M] bool, True for real nodes."""
+    volume: jnp.ndarray
+    """[T] area (2D, length²) or volume (3D, length³), exact from the outline / mesh."""
+    mass: jnp.ndarray
+    """[T] mass = density × volume."""
+    inertia: jnp.ndarray
+    """[T] polar moment of inertia about the centroid (2D) or [T, 3] principal moments (3D)."""
+    radius: jnp.ndarray
+    """[T] bounding radius: max distance of the grain surface from the centroid, length."""
+    density: jnp.ndarray
+    """[T] density, mass / length^d."""
+
+    @property
+    def dim(self) -> int:
+        return int(self.nodes.shape[-1])
+
+    @property
+    def n_templates(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def max_nodes(self) -> int:
+        return int(self.nodes.shape[1])
+
+    def n_nodes(self) -> np.ndarray:
+        """[T] number of real nodes per template."""
+        return np.asarray(self.node_mask).sum(axis=1)
+
+    def __getitem__(self, t) -> "GrainTemplates":
+        """Templates ``t`` (int, slice or index array) as a smaller batch."""
+        if isinstance(t, (int, np.integer)):
+            t = slice(int(t), int(t) + 1)
+        return GrainTemplates(**{f: getattr(self, f)[t] for f in _FIELDS})
+
+
+_FIELDS = (
+    "phi", "origin", "spacing", "grid_shape", "nodes", "node_weight", "node_mask",
+    "volume", "mass", "inertia", "radius", "density",
+)
+
+
+def grid_around(lo, hi, spacing: float, margin_cells: int = 3):
+    """Origin [d] and shape [d] of a grid with spacing h covering [lo, hi] plus a margin.
+
+    The margin (in cells) keeps Φ > 0 along the whole grid boundary so that the
+    outside continuation of `levelset.value` stays positive.
+    """
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    if spacing <= 0:
+        raise ValueError(f"grid spacing must be > 0, got {spacing}")
+    origin = lo - margin_cells * spacing
+    shape = np.ceil((hi + margin_cells * spacing - origin) / spacing).astype(int) + 1
+    return origin, shape
+
+
+def make_template(
+    phi,
+    origin,
+    spacing: float,
+    nodes,
+    node_weight,
+    volume: float,
+    inertia_per_density,
+    *,
+    density: float = DEFAULT_DENSITY,
+    radius: float | None = None,
+) -> GrainTemplates:
+    """Assemble one template (T = 1) from body-frame data (low-level constructor).
+
+    Args:
+      phi: [*G] Φ samples; origin: [d]; spacing: h.
+      nodes: [M, d] surface nodes; node_weight: [M] quadrature weights.
+      volume: area (2D) / volume (3D).
+      inertia_per_density: 2D polar moment / ρ (scalar) or 3D principal moments / ρ [3].
+      density: ρ; radius: bounding radius (default: max node distance).
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    nodes = np.asarray(nodes, dtype=np.float64)
+    d = nodes.shape[-1]
+    if d not in (2, 3) or phi.ndim != d:
+        raise ValueError(f"template dimension mismatch: nodes are {d}-D, grid is {phi.ndim}-D")
+    if not np.all(np.isfinite(phi)) or not np.all(np.isfinite(nodes)):
+        raise ValueError("template has NaN or Inf in its level set or nodes")
+    if density <= 0:
+        raise ValueError(f"density must be > 0, got {density}")
+    if radius is None:
+        radius = float(np.max(np.linalg.norm(nodes, axis=1)))
+    inertia = np.asarray(inertia_per_density, dtype=np.float64) * density
+    if d == 3 and inertia.shape != (3,):
+        raise ValueError(f"3D inertia must be 3 principal moments, got shape {inertia.shape}")
+    return GrainTemplates(
+        phi=jnp.asarray(phi)[None],
+        origin=jnp.asarray(np.asarray(origin, dtype=np.float64))[None],
+        spacing=jnp.asarray([spacing]),
+        grid_shape=jnp.asarray(np.asarray(phi.shape, dtype=np.int32))[None],
+        nodes=jnp.asarray(nodes)[None],
+        node_weight=jnp.asarray(np.asarray(node_weight, dtype=np.float64))[None],
+        node_mask=jnp.ones((1, nodes.shape[0]), dtype=bool),
+        volume=jnp.asarray([volume]),
+        mass=jnp.asarray([density * volume]),
+        inertia=jnp.asarray(inertia)[None],
+        radius=jnp.asarray([radius]),
+        density=jnp.asarray([density]),
+    )
+
+
+def stack(templates: Sequence[GrainTemplates]) -> GrainTemplates:
+    """Concatenate templates into one padded batch.
+
+    Grids are padded (with the largest Φ of each grid, never read thanks to
+    ``grid_shape``) to the largest shape per axis; node arrays are padded with
+    zero-weight, masked nodes at the origin.
+    """
+    templates = list(templates)
+    if not templates:
+        raise ValueError("stack() needs at least one template")
+    dims = {t.dim for t in templates}
+    if len(dims) != 1:
+        raise ValueError(f"cannot stack templates of mixed dimension: {sorted(dims)}")
+    d = dims.pop()
+    g = np.max([np.asarray(t.phi.shape[1:]) for t in templates], axis=0)
+    m = max(t.max_nodes for t in templates)
+    out = {f: [] for f in _FIELDS}
+    for t in templates:
+        phi = np.asarray(t.phi)
+        pad = [(0, 0)] + [(0, int(g[k] - phi.shape[1 + k])) for k in range(d)]
+        out["phi"].append(np.pad(phi, pad, constant_values=float(phi.max())))
+        dm = m - t.max_nodes
+        out["nodes"].append(np.pad(np.asarray(t.nodes), [(0, 0), (0, dm), (0, 0)]))
+        out["node_weight"].append(np.pad(np.asarray(t.node_weight), [(0, 0), (0, dm)]))
+        out["node_mask"].append(np.pad(np.asarray(t.node_mask), [(0, 0), (0, dm)]))
+        for f in ("origin", "spacing", "grid_shape", "volume", "mass", "inertia", "radius", "density"):
+            out[f].append(np.asarray(getattr(t, f)))
+    return GrainTemplates(**{f: jnp.asarray(np.concatenate(v, axis=0)) for f, v in out.items()})
+
+
+def disk(radius: float, *, n_nodes: int = 100, spacing: float | None = None,
+         density: float = DEFAULT_DENSITY) -> GrainTemplates:
+    """A disk of radius r: exact Φ = |x| − r, n equally spaced nodes of weight 2πr/n.
+
+    Mass ρπr², polar inertia m r²/2 (closed forms). ``spacing`` defaults to r/10.
+    """
+    if radius <= 0:
+        raise ValueError(f"disk radius must be > 0, got {radius}")
+    h = radius / 10 if spacing is None else spacing
+    origin, shape = grid_around([-radius] * 2, [radius] * 2, h)
+    pts = np.stack(np.meshgrid(*[origin[k] + h * np.arange(shape[k]) for k in range(2)],
+                               indexing="ij"), axis=-1)
+    phi = np.linalg.norm(pts, axis=-1) - radius
+    a = 2 * np.pi * np.arange(n_nodes) / n_nodes
+    nodes = radius * np.stack([np.cos(a), np.sin(a)], axis=1)
+    area = np.pi * radius**2
+    return make_template(phi, origin, h, nodes, np.full(n_nodes, 2 * np.pi * radius / n_nodes),
+                         area, area * radius**2 / 2, density=density, radius=radius)
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """[n, 3] nearly uniform unit vectors on the sphere (golden-spiral lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z * z)
+    a = np.pi * (1 + 5**0.5) * i
+    return np.stack([r * np.cos(a), r * np.sin(a), z], axis=1)
+
+
+def sphere(radius: float, *, n_nodes: int = 402, spacing: float | None = None,
+           density: float = DEFAULT_DENSITY) -> GrainTemplates:
+    """A sphere of radius r: exact Φ = |x| − r, Fibonacci nodes of weight 4πr²/n.
+
+    Mass ρ(4/3)πr³, principal inertia (2/5) m r² (closed forms). ``spacing``
+    defaults to r/10 (YADE's R1 resolution, ../shared/peers/yade).
+    """
+    if radius <= 0:
+        raise ValueError(f"sphere radius must be > 0, got {radius}")
+    h = radius / 10 if spacing is None else spacing
+    origin, shape = grid_around([-radius] * 3, [radius] * 3, h)
+    pts = np.stack(np.meshgrid(*[origin[k] + h * np.arange(shape[k]) for k in range(3)],
+                               indexing="ij"), axis=-1)
+    phi = np.linalg.norm(pts, axis=-1) - radius
+    nodes = radius * fibonacci_sphere(n_nodes)
+    vol = 4 / 3 * np.pi * radius**3
+    return make_template(phi, origin, h, nodes, np.full(n_nodes, 4 * np.pi * radius**2 / n_nodes),
+                         vol, np.full(3, 0.4 * vol * radius**2), density=density, radius=radius)
