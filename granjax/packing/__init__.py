@@ -1,0 +1,17 @@
+"""Packing studies: pluviation setups and mesoscale measures (φ, Z, RVE; SPEC P1–P5)."""
+
+from granjax.packing.measure import (
+    PackingFraction,
+    RVEStudy,
+    contact_degree,
+    coordination_number,
+    packing_fraction,
+    rve,
+    rve_study,
+    world_nodes,
+)
+
+__all__ = [
+    "PackingFraction", "RVEStudy", "contact_degree", "coordination_number", "packing_fraction",
+    "rve", "rve_study", "world_nodes",
+]
