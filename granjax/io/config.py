@@ -1,0 +1,431 @@
+"""YAML configs loaded into validated frozen dataclasses (SPEC X1–X2).
+
+A job declares its config as a frozen dataclass whose fields use `param` to
+state the allowed range, the choices, the unit and a help line::
+
+    @dataclass(frozen=True)
+    class Box:
+        width: float = param(108.0, gt=0, unit="m", help="inner width")
+
+    @dataclass(frozen=True)
+    class PackConfig:
+        seed: int = param(0, ge=0)
+        box: Box = param(default_factory=Box)
+        shapes: tuple[str, ...] = param(("disk",), choices=("disk", "ellipse"))
+
+`load_config(path, PackConfig, overrides=["box.width=64"])` reads the file,
+applies ``--set`` style overrides (values parsed with YAML scalar rules) and
+validates everything. Any unknown key, wrong type, value out of range or
+duplicate key raises `ConfigError` naming the key path, where it came from
+(the file or the ``--set`` override) and what is allowed. `dump_config` writes
+a resolved config back to YAML that loads to an equal object.
+
+Accepted types: bool, int, float, str, ``Literal[...]``, ``X | None``,
+``tuple[X, ...]``, ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses and
+``Any``. Numbers written like ``1e11`` (which YAML 1.1 reads as a string) are
+accepted for int/float fields; an int field accepts an integral float.
+Range / choice metadata on a tuple field applies to each element.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import re
+import types
+import typing
+from pathlib import Path
+from typing import Any, Iterable, Literal, Mapping
+
+import yaml
+
+__all__ = [
+    "ConfigError", "apply_overrides", "describe", "dump_config", "from_dict", "load_config",
+    "param", "parse_override", "read_yaml", "to_dict",
+]
+
+
+class ConfigError(ValueError):
+    """A config is invalid: names the key path, the source (file or ``--set``) and what is allowed."""
+
+    def __init__(self, message: str, *, key: str = "", source: str = "", allowed: str = ""):
+        self.key, self.source, self.allowed = key, source, allowed
+        where = f"{source}: " if source else ""
+        what = f"key '{key}': " if key else ""
+        tail = f" (allowed: {allowed})" if allowed else ""
+        super().__init__(f"{where}{what}{message}{tail}")
+
+
+def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
+          ge: float | None = None, gt: float | None = None, le: float | None = None,
+          lt: float | None = None, choices: Iterable[Any] | None = None, unit: str = "",
+          help: str = "") -> Any:
+    """A dataclass field with validation metadata (range bounds, choices, unit, help text)."""
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "unit": unit, "help": help,
+            "choices": None if choices is None else tuple(choices)}
+    if default is not dataclasses.MISSING and default_factory is not dataclasses.MISSING:
+        raise ValueError("param(): give default or default_factory, not both")
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- YAML
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate mapping keys (PyYAML keeps the last one silently)."""
+
+
+def _construct_mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise ConfigError(f"duplicate key at line {key_node.start_mark.line + 1}", key=str(key),
+                              source=str(getattr(loader, "name", "")))
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Read a YAML file into a dict; an empty file is {}. Raises ConfigError on bad YAML."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("config file not found", source=str(path))
+    text = path.read_text()
+    try:
+        loader = _UniqueKeyLoader(text)
+        loader.name = str(path)
+        try:
+            data = loader.get_single_data()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError as err:
+        raise ConfigError(f"not valid YAML: {err}", source=str(path)) from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"top level must be a mapping of keys, got {type(data).__name__}",
+                          source=str(path))
+    return data
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def _split_key(key: str) -> list[str]:
+    parts = key.split(".")
+    if not key or any(not p for p in parts):
+        raise ConfigError("empty key segment", key=key, source=f"--set {key}")
+    return parts
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``key.sub=value`` into (["key", "sub"], value) with YAML scalar semantics."""
+    if "=" not in text:
+        raise ConfigError("override must look like key.sub=value", source=f"--set {text}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"value is not valid YAML: {err}", key=key, source=f"--set {text}") from err
+    return _split_key(key), value
+
+
+def apply_overrides(data: Mapping, overrides: Iterable[str]) -> tuple[dict, dict]:
+    """Apply ``key.sub=value`` overrides to a nested dict (copied).
+
+    A numeric segment indexes a list (``shapes.1.radius=2``). Missing mapping
+    levels are created; whether a key exists in the schema is checked by
+    `from_dict`. Returns (new data, {key path tuple: "--set ..." source}).
+    """
+    out = _deepcopy(data)
+    sources: dict[tuple, str] = {}
+    for text in overrides:
+        parts, value = parse_override(text)
+        src = f"--set {text}"
+        node: Any = out
+        for i, part in enumerate(parts):
+            last = i == len(parts) - 1
+            if isinstance(node, list):
+                if not re.fullmatch(r"-?\d+", part) or not -len(node) <= int(part) < len(node):
+                    raise ConfigError(f"'{part}' is not an index of a list of {len(node)}",
+                                      key=".".join(parts[: i + 1]), source=src)
+                part = int(part)
+                if last:
+                    node[part] = value
+                else:
+                    node = node[part]
+            elif isinstance(node, dict):
+                if last:
+                    node[part] = value
+                else:
+                    if not isinstance(node.get(part), (dict, list)):
+                        node[part] = {}
+                    node = node[part]
+            else:
+                raise ConfigError("cannot set a sub-key of a scalar value",
+                                  key=".".join(parts[: i + 1]), source=src)
+        sources[tuple(str(p) for p in parts)] = src
+    return out, sources
+
+
+def _deepcopy(x):
+    if isinstance(x, dict):
+        return {k: _deepcopy(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_deepcopy(v) for v in x]
+    return x
+
+
+# --------------------------------------------------------------------------- validation
+
+
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
+def _range_text(meta: Mapping) -> str:
+    lo = hi = None
+    if meta.get("ge") is not None:
+        lo = f"[{meta['ge']:g}"
+    if meta.get("gt") is not None:
+        lo = f"({meta['gt']:g}"
+    if meta.get("le") is not None:
+        hi = f"{meta['le']:g}]"
+    if meta.get("lt") is not None:
+        hi = f"{meta['lt']:g})"
+    if lo is None and hi is None:
+        return ""
+    return f"{lo or '(-inf'}, {hi or 'inf)'}"
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+class _Ctx:
+    def __init__(self, source: str, sources: Mapping[tuple, str]):
+        self.source, self.sources = source, sources
+
+    def fail(self, path: tuple, message: str, allowed: str = "") -> ConfigError:
+        src = self.source
+        for n in range(len(path), 0, -1):
+            if path[:n] in self.sources:
+                src = self.sources[path[:n]]
+                break
+        return ConfigError(message, key=_key(path), source=src, allowed=allowed)
+
+
+def _key(path: tuple) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out
+
+
+def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx):
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            if type(None) in args:
+                return None
+            raise ctx.fail(path, "must not be null", _type_name(tp))
+        rest = [a for a in args if a is not type(None)]
+        errors = []
+        for a in rest:
+            try:
+                return _convert(a, value, meta, path, ctx)
+            except ConfigError as err:
+                errors.append(err)
+        if len(errors) == 1:
+            raise errors[0]
+        raise ctx.fail(path, f"value {value!r} matches none of the types", " | ".join(map(_type_name, args)))
+    if origin is Literal:
+        if not any(value == a and type(value) is type(a) for a in args):
+            raise ctx.fail(path, f"value {value!r} is not one of the choices", ", ".join(map(repr, args)))
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ctx.fail(path, f"must be a mapping (section), got {type(value).__name__}",
+                           "keys " + ", ".join(f.name for f in dataclasses.fields(tp)))
+        return _from_mapping(tp, value, path, ctx)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ctx.fail(path, f"must be a list, got {type(value).__name__} {value!r}", _type_name(tp))
+        if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis) and args:
+            if len(value) != len(args):
+                raise ctx.fail(path, f"must have exactly {len(args)} entries, got {len(value)}", _type_name(tp))
+            items = [_convert(a, v, meta, path + (i,), ctx) for i, (a, v) in enumerate(zip(args, value))]
+        else:
+            elem = args[0] if args else Any
+            items = [_convert(elem, v, meta, path + (i,), ctx) for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ctx.fail(path, f"must be a mapping, got {type(value).__name__}", _type_name(tp))
+        kt, vt = args if args else (str, Any)
+        out = {}
+        for k, v in value.items():
+            if kt is str and not isinstance(k, str):
+                raise ctx.fail(path + (str(k),), "mapping keys must be strings")
+            out[k] = _convert(vt, v, {}, path + (str(k),), ctx)
+        return out
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ctx.fail(path, f"must be true or false, got {value!r}", "true, false")
+        return value
+    if tp in (int, float):
+        v = value
+        if isinstance(v, str) and _NUMBER.fullmatch(v.strip()):
+            v = float(v) if tp is float or not re.fullmatch(r"[-+]?\d+", v.strip()) else int(v)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ctx.fail(path, f"must be a number ({tp.__name__}), got {type(value).__name__} {value!r}",
+                           (_range_text(meta) + unit).strip() or tp.__name__)
+        if isinstance(v, float) and math.isnan(v):
+            raise ctx.fail(path, "must not be NaN", (_range_text(meta) + unit).strip())
+        if tp is int:
+            if isinstance(v, float):
+                if not v.is_integer():
+                    raise ctx.fail(path, f"must be an integer, got {value!r}",
+                                   (_range_text(meta) + unit).strip() or "int")
+                v = int(v)
+        else:
+            v = float(v)
+        _check_range(v, meta, path, ctx, unit)
+        return v
+    if tp is str:
+        if not isinstance(value, str):
+            raise ctx.fail(path, f"must be a string, got {type(value).__name__} {value!r} (quote it in YAML)",
+                           _choices_text(meta) or "str")
+        if meta.get("choices") is not None and value not in meta["choices"]:
+            raise ctx.fail(path, f"value {value!r} is not one of the choices", _choices_text(meta))
+        return value
+    if tp is Path:
+        if not isinstance(value, str):
+            raise ctx.fail(path, f"must be a path string, got {value!r}")
+        return Path(value)
+    raise TypeError(f"config schema type {tp!r} at '{_key(path)}' is not supported")
+
+
+def _choices_text(meta):
+    ch = meta.get("choices")
+    return "" if ch is None else ", ".join(map(str, ch))
+
+
+def _check_range(v, meta, path, ctx, unit):
+    bad = ((meta.get("ge") is not None and not v >= meta["ge"])
+           or (meta.get("gt") is not None and not v > meta["gt"])
+           or (meta.get("le") is not None and not v <= meta["le"])
+           or (meta.get("lt") is not None and not v < meta["lt"]))
+    if bad:
+        raise ctx.fail(path, f"value {v!r} is out of range", _range_text(meta) + unit)
+    if meta.get("choices") is not None and v not in meta["choices"]:
+        raise ctx.fail(path, f"value {v!r} is not one of the choices", _choices_text(meta))
+
+
+def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx):
+    hints = typing.get_type_hints(schema)
+    fields = {f.name: f for f in dataclasses.fields(schema) if f.init}
+    for k in data:
+        if k not in fields:
+            close = difflib.get_close_matches(str(k), list(fields), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ctx.fail(path + (str(k),), f"unknown key{hint}", "keys " + ", ".join(fields))
+    kwargs = {}
+    for name, f in fields.items():
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], f.metadata, path + (name,), ctx)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ctx.fail(path + (name,), "missing required key", _type_name(hints[name]))
+    try:
+        return schema(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise ctx.fail(path, f"invalid section: {err}") from err
+
+
+def from_dict(schema, data: Mapping, *, source: str = "<dict>", sources: Mapping[tuple, str] | None = None):
+    """Validate a nested dict against a dataclass schema and build the frozen config.
+
+    ``source`` names the file in error messages; ``sources`` maps key paths to the
+    ``--set`` override that wrote them (from `apply_overrides`).
+    """
+    if not dataclasses.is_dataclass(schema):
+        raise TypeError(f"schema must be a dataclass type, got {schema!r}")
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config must be a mapping, got {type(data).__name__}", source=source)
+    return _from_mapping(schema, data, (), _Ctx(source, sources or {}))
+
+
+def load_config(path: str | Path, schema, overrides: Iterable[str] = (), *, ignore: Iterable[str] = ()):
+    """Read a YAML file, apply ``key=value`` overrides, validate into ``schema``.
+
+    ``ignore`` lists top-level keys that are not part of the schema (such as ``job``).
+    """
+    data = read_yaml(path)
+    data, sources = apply_overrides(data, overrides)
+    for k in ignore:
+        data.pop(k, None)
+    return from_dict(schema, data, source=str(path), sources=sources)
+
+
+# --------------------------------------------------------------------------- dumping
+
+
+def to_dict(cfg) -> Any:
+    """A config dataclass (or nested value) as plain YAML-safe Python data."""
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (list, tuple)):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, dict):
+        return {k: to_dict(v) for k, v in cfg.items()}
+    if isinstance(cfg, Path):
+        return str(cfg)
+    return cfg
+
+
+def dump_config(cfg, *, job: str | None = None) -> str:
+    """YAML text of a resolved config (``job:`` first when given); loads back to an equal config."""
+    data = to_dict(cfg)
+    if job is not None:
+        data = {"job": job, **data}
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+
+
+def describe(schema, indent: int = 0) -> str:
+    """Human-readable listing of a schema: key, type, default, range / choices, unit, help."""
+    lines = []
+    hints = typing.get_type_hints(schema)
+    for f in dataclasses.fields(schema):
+        tp = hints[f.name]
+        meta = f.metadata
+        if f.default is not dataclasses.MISSING:
+            default = repr(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            default = "(section)" if dataclasses.is_dataclass(tp) else repr(f.default_factory())
+        else:
+            default = "(required)"
+        extra = " ".join(x for x in (_range_text(meta), _choices_text(meta) and f"{{{_choices_text(meta)}}}",
+                                     meta.get("unit", "")) if x)
+        text = f"{' ' * indent}{f.name}: {_type_name(tp) if not dataclasses.is_dataclass(tp) else ''}"
+        text += f" = {default}" if not dataclasses.is_dataclass(tp) else ""
+        if extra:
+            text += f"  [{extra}]"
+        if meta.get("help"):
+            text += f"  # {meta['help']}"
+        lines.append(text.rstrip())
+        if dataclasses.is_dataclass(tp):
+            lines.append(describe(tp, indent + 2))
+    return "\n".join(lines)
