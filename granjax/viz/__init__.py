@@ -1,0 +1,9 @@
+"""Plots of packings, force chains, φ/Z maps, RVE studies and grain templates (SPEC X4).
+
+Object-oriented matplotlib on the Agg canvas: no pyplot, no backend change, no
+import-time side effects.
+"""
+
+from granjax.viz.plots import plot_force_chains, plot_map, plot_packing, plot_rve_study, plot_templates
+
+__all__ = ["plot_force_chains", "plot_map", "plot_packing", "plot_rve_study", "plot_templates"]
