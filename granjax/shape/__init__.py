@@ -19,7 +19,28 @@ from granjax.shape.descriptors import (
     self_intersects,
     sphericity,
 )
+from granjax.shape.images import ScanGrains, from_image, from_labels, to_image
 from granjax.shape.levelset import value, value_and_grad
+from granjax.shape.library import (
+    capsule,
+    capsule_outline,
+    ellipse,
+    ellipse_outline,
+    ellipse_sdf,
+    ellipsoid,
+    ellipsoid_sdf,
+    rounded_box,
+    rounded_polygon,
+    rounded_polygon_outline,
+    superellipse,
+    superellipse_outline,
+    superquadric,
+    three_disk_clump,
+    three_disk_clump_outline,
+)
+from granjax.shape.mesh import from_implicit, from_mesh, icosphere, mesh_moments, mesh_sdf
+from granjax.shape.meshing import to_mesh
+from granjax.shape.outline import from_outline, outline_of, polygon_moments, polygon_sdf
 from granjax.shape.templates import (
     DEFAULT_DENSITY,
     GrainTemplates,
@@ -37,4 +58,11 @@ __all__ = [
     "elongation_flatness", "inscribed_radius", "polygon_area", "polygon_centroid",
     "polygon_second_moments", "principal_curvatures", "principal_extents", "roundness",
     "roundness_3d", "roundness_details", "self_intersects", "sphericity",
+    "ScanGrains", "from_image", "from_labels", "to_image",
+    "capsule", "capsule_outline", "ellipse", "ellipse_outline", "ellipse_sdf", "ellipsoid",
+    "ellipsoid_sdf", "rounded_box", "rounded_polygon", "rounded_polygon_outline",
+    "superellipse", "superellipse_outline", "superquadric", "three_disk_clump",
+    "three_disk_clump_outline",
+    "from_implicit", "from_mesh", "icosphere", "mesh_moments", "mesh_sdf", "to_mesh",
+    "from_outline", "outline_of", "polygon_moments", "polygon_sdf",
 ]

@@ -545,11 +545,22 @@ def from_implicit(sdf_fn, bounds, *, resolution: int = 64, spacing: float | None
         raise ValueError("the implicit shape reaches the bounds; enlarge bounds")
     if val.min() >= 0:
         raise ValueError("the implicit function is nowhere negative inside bounds (empty shape)")
-    verts, faces, _, _ = marching_cubes(val, 0.0, spacing=(hm, hm, hm))
+    verts, faces, _, _ = marching_cubes(nudge_off_level(val, 0.0, hm), 0.0, spacing=(hm, hm, hm))
     verts = verts + origin
     if signed_volume(verts, faces) < 0:  # skimage's winding convention: make it outward
         faces = faces[:, ::-1]
     return from_mesh(verts, faces, spacing=spacing, n_nodes=n_nodes, density=density)
+
+
+def nudge_off_level(values, level, h):
+    """Samples within 1e-6 h of ``level`` moved to level + 1e-6 h (marching-cubes hygiene).
+
+    A sample exactly on the iso-level makes marching cubes emit zero-area
+    triangles (coincident vertices); moving it by 1e-6 h shifts the surface by at
+    most that much and keeps the mesh a valid closed manifold.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    return np.where(np.abs(v - level) < 1e-6 * h, level + 1e-6 * h, v)
 
 
 def rotation_to_quaternion(R) -> np.ndarray:
