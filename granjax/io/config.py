@@ -42,7 +42,7 @@ import yaml
 
 __all__ = [
     "ConfigError", "apply_overrides", "describe", "dump_config", "from_dict", "load_config",
-    "param", "parse_override", "read_yaml", "to_dict",
+    "param", "parse_override", "read_yaml", "to_dict", "validate_value",
 ]
 
 
@@ -366,6 +366,16 @@ def from_dict(schema, data: Mapping, *, source: str = "<dict>", sources: Mapping
     if not isinstance(data, Mapping):
         raise ConfigError(f"config must be a mapping, got {type(data).__name__}", source=source)
     return _from_mapping(schema, data, (), _Ctx(source, sources or {}))
+
+
+def validate_value(tp, value, *, key: str, source: str = "", **meta):
+    """Validate and convert one value against a type (and ``ge``/``gt``/``le``/``lt``/``choices``/``unit``).
+
+    Raises ConfigError naming ``key`` and ``source``; TypeError if ``tp`` is not a
+    supported config type.
+    """
+    full = {"ge": None, "gt": None, "le": None, "lt": None, "choices": None, "unit": "", **meta}
+    return _convert(tp, value, full, (key,), _Ctx(source, {}))
 
 
 def load_config(path: str | Path, schema, overrides: Iterable[str] = (), *, ignore: Iterable[str] = ()):

@@ -233,6 +233,7 @@ def plot_templates(target, templates, *, names: Sequence[str] | None = None, col
     fig = Figure(figsize=(2.6 * cols, 2.6 * rows + (0.4 if title else 0)))
     FigureCanvasAgg(fig)
     palette = _palette(t)
+    lim = 1.1 * float(np.max(np.abs(np.where(mask[..., None], nodes, 0.0))))  # same scale in every panel
     axes = []
     for i in range(t):
         ax = fig.add_subplot(rows, cols, i + 1)
@@ -244,6 +245,8 @@ def plot_templates(target, templates, *, names: Sequence[str] | None = None, col
         else:
             ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=3, cmap="viridis")
             what = f"volume {vol[i]:.4g}"
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
         ax.set_aspect("equal")
         ax.set_title(f"{names[i] if names else f'template {i}'}\n{what}", fontsize="small")
         ax.tick_params(labelsize="x-small")

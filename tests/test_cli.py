@@ -1,0 +1,236 @@
+"""`granjax` command line and job runner (SPEC X1–X3): default config, --set, errors,
+run records, Ctrl-C / SIGTERM marking, and resume == uninterrupted."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from granjax.cli import main
+from granjax.io import default_config_path, load_run, read_yaml
+from granjax.io.jobs import QUICKSTART_ENV
+from granjax.io.vtk import read_vtp
+
+REPO = Path(__file__).resolve().parents[1]
+# disk() builds float32 arrays under the default precision; a relative error of
+# 1e-6 covers float32 rounding (eps 1.2e-7) of r² and π r².
+F32 = 1e-6
+
+TINY = """job: shapes
+descriptors: false
+shapes:
+  - {kind: disk, params: {radius: 0.5, n_nodes: 16}, name: small}
+"""
+
+# A deterministic toy job with a checkpoint each step: a PRNG random walk whose
+# whole state (position, key, step) is checkpointed; `stop_at` raises
+# KeyboardInterrupt as a Ctrl-C arriving during step `stop_at` would.
+TOY = '''
+from dataclasses import dataclass
+import time
+import jax, jax.numpy as jnp
+from granjax.io import param, register_job
+
+@dataclass(frozen=True)
+class WalkConfig:
+    seed: int = param(0, ge=0)
+    steps: int = param(8, ge=1)
+    stop_at: int | None = param(None, ge=0)
+    sleep: float = param(0.0, ge=0)
+
+@register_job("toy_walk", schema=WalkConfig)
+def walk(cfg, run, progress):
+    """Random walk with a checkpoint every step."""
+    state = {"x": jnp.zeros(3), "key": jax.random.key(cfg.seed), "step": 0}
+    loaded = run.load_checkpoint(state)
+    if loaded is not None:
+        state, _ = loaded
+    while state["step"] < cfg.steps:
+        if cfg.stop_at is not None and state["step"] == cfg.stop_at:
+            raise KeyboardInterrupt
+        key, sub = jax.random.split(state["key"])
+        state = {"x": state["x"] + jax.random.normal(sub, (3,)), "key": key, "step": state["step"] + 1}
+        run.save_checkpoint(state, state["step"])
+        progress(state["step"], cfg.steps)
+        time.sleep(cfg.sleep)
+    run.save_arrays("final", x=state["x"])
+    return {"x_norm": float(jnp.linalg.norm(state["x"])), "steps": state["step"]}
+'''
+
+
+@pytest.fixture
+def toy_module(tmp_path, monkeypatch):
+    mod = tmp_path / "mods"
+    mod.mkdir()
+    (mod / "granjax_toy_walk.py").write_text(TOY)
+    monkeypatch.syspath_prepend(str(mod))
+    import importlib
+    importlib.import_module("granjax_toy_walk")
+    return mod
+
+
+def only_run(out: Path) -> Path:
+    runs = [p for p in out.iterdir() if p.is_dir()]
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
+def test_run_without_arguments_uses_quickstart_env(tmp_path, monkeypatch, capsys):
+    cfg = tmp_path / "quick.yaml"
+    cfg.write_text(TINY)
+    monkeypatch.setenv(QUICKSTART_ENV, str(cfg))
+    out = tmp_path / "runs"
+    assert main(["run", "--out", str(out), "--quiet"]) == 0
+    path = only_run(out)
+    assert capsys.readouterr().out.strip() == str(path)
+    run = load_run(path)
+    assert run.status == "complete" and run.record["config_file"] == str(cfg)
+    assert run.config["job"] == "shapes" and run.config["shapes"][0]["params"]["radius"] == 0.5
+    (shape,) = run.results["shapes"]
+    assert shape["area"] == pytest.approx(np.pi * 0.25, rel=F32)  # π r²
+    assert shape["mass"] == pytest.approx(2650 * np.pi * 0.25, rel=F32)  # ρ π r²
+    assert shape["inertia"] == pytest.approx(2650 * np.pi * 0.25 * 0.25 / 2, rel=F32)  # m r² / 2
+    assert shape["n_nodes"] == 16
+    assert [p.name for p in run.plots] == ["shapes_2d.png"]
+    assert run.arrays["templates_2d"]["nodes"].shape == (1, 16, 2)
+    vtk = read_vtp(path / "vtk" / "shapes_2d.vtp")
+    assert len(vtk["polys"]) == 1 and vtk["points"].shape == (16, 3)
+    assert run.record["versions"]["numpy"] == np.__version__
+    assert run.record["wall_s"] > 0 and "job_s" in run.record["timings"]
+
+
+def test_run_without_arguments_finds_configs_under_cwd(tmp_path, monkeypatch):
+    monkeypatch.delenv(QUICKSTART_ENV, raising=False)
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "quickstart.yaml").write_text(TINY)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--quiet", "--name", "q"]) == 0
+    assert load_run(tmp_path / "runs" / "q").status == "complete"
+
+
+def test_default_is_the_repository_quickstart(tmp_path, monkeypatch):
+    monkeypatch.delenv(QUICKSTART_ENV, raising=False)
+    monkeypatch.chdir(tmp_path)  # no configs/ here: falls back to the checkout's file
+    path = default_config_path()
+    assert path == REPO / "configs" / "quickstart.yaml"
+    from granjax.io.jobs import _resolve_config
+    job, spec, cfg = _resolve_config(path, [])  # validates (and checks) without running
+    assert job == spec.name
+    monkeypatch.setenv(QUICKSTART_ENV, str(tmp_path / "nope.yaml"))
+    with pytest.raises(ValueError, match="does not exist"):
+        default_config_path()
+
+
+def test_set_overrides_reach_the_job(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(TINY)
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "shapes.0.params.radius=2",
+                 "--set", "density=1000", "--set", "vtk=false"]) == 0
+    run = load_run(only_run(out))
+    assert run.results["shapes"][0]["mass"] == pytest.approx(1000 * np.pi * 4, rel=F32)
+    assert run.config["density"] == 1000.0 and run.config["shapes"][0]["params"]["radius"] == 2
+    assert not (run.path / "vtk").exists()
+    assert run.record["overrides"] == ["shapes.0.params.radius=2", "density=1000", "vtk=false"]
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (["--set", "density=-1"], ["--set density=-1", "key 'density'", "out of range", "(0, inf) kg/m^d"]),
+    (["--set", "shapes.0.kind=hexagon"], ["key 'shapes[0].kind'", "not one of the choices"]),
+    (["--set", "shapes.0.params.radius=oops"], ["key 'shapes[0].params.radius'", "must be a number"]),
+    (["--set", "shapes.0.params.radius=-1"], ["key 'shapes[0].params'", "disk rejected its params",
+                                             "radius must be > 0"]),
+    (["--set", "shapes.0.params.colour=1"], ["key 'shapes[0].params'", "do not fit disk", "colour"]),
+    (["--set", "job=nojob"], ["--set job=nojob", "unknown job 'nojob'", "shapes"]),
+    (["--set", "shaeps=1"], ["unknown key", "did you mean 'shapes'"]),
+])
+def test_config_errors_exit_2_and_write_nothing(tmp_path, capsys, args, fragments):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(TINY)
+    out = tmp_path / "runs"
+    code = main(["run", str(cfg), "--out", str(out), "--quiet", *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    for frag in fragments:
+        assert frag in err, err
+    assert not out.exists()
+
+
+def test_list_and_defaults(capsys, tmp_path):
+    assert main(["list"]) == 0
+    assert "shapes" in capsys.readouterr().out
+    assert main(["defaults", "shapes"]) == 0
+    text = capsys.readouterr().out
+    p = tmp_path / "d.yaml"
+    p.write_text(text)
+    data = read_yaml(p)
+    assert data["job"] == "shapes" and data["shapes"][0]["kind"] == "disk"
+    assert "density: float = 2650.0" in text
+
+
+def test_interrupt_marks_record_and_resume_equals_uninterrupted(tmp_path, toy_module, capsys):
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: toy_walk\nseed: 11\nsteps: 8\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--name", "full", "--quiet"]) == 0
+    assert main(["run", str(cfg), "--out", str(out), "--name", "cut", "--quiet", "--set", "stop_at=5"]) == 130
+    cut = load_run(out / "cut")
+    assert cut.status == "interrupted" and cut.record["error"] == "KeyboardInterrupt"
+    assert sorted(p.name for p in (out / "cut" / "checkpoints").iterdir())[-1] == "ckpt_0000000005.npz"
+    assert "final" not in cut.arrays and cut.results == {}
+    assert main(["run", "--resume", str(out / "cut"), "--set", "stop_at=null", "--quiet"]) == 0
+    done, full = load_run(out / "cut"), load_run(out / "full")
+    assert done.status == "complete" and len(done.record["resumes"]) == 1
+    assert done.results == full.results and done.results["steps"] == 8
+    np.testing.assert_array_equal(done.arrays["final"]["x"], full.arrays["final"]["x"])  # bit-identical
+    assert done.config["stop_at"] is None
+
+
+def test_sigterm_kill_then_resume(tmp_path, toy_module):
+    """A real signal to a running `granjax run` process, then resume in-process."""
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: granjax_toy_walk:walk\nseed: 3\nsteps: 40\nsleep: 0.05\n")
+    out = tmp_path / "runs"
+    # the child runs in float64 like this test session, so its checkpoint fits our template
+    env = {**os.environ, "JAX_ENABLE_X64": "1",
+           "PYTHONPATH": os.pathsep.join([str(toy_module), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out", str(out),
+                             "--name", "killed", "--quiet"], env=env, stderr=subprocess.PIPE)
+    ckpts = out / "killed" / "checkpoints"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (ckpts.is_dir() and any(ckpts.glob("ckpt_*.npz"))):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()
+    rec = json.loads((out / "killed" / "record.json").read_text())
+    assert rec["status"] == "interrupted" and rec["error"] == "SIGTERM"
+    cfg_full = tmp_path / "walk_full.yaml"
+    cfg_full.write_text("job: granjax_toy_walk:walk\nseed: 3\nsteps: 40\n")
+    assert main(["run", str(cfg_full), "--out", str(out), "--name", "ref", "--quiet"]) == 0
+    assert main(["run", "--resume", str(out / "killed"), "--set", "sleep=0", "--quiet"]) == 0
+    np.testing.assert_array_equal(load_run(out / "killed").arrays["final"]["x"],
+                                  load_run(out / "ref").arrays["final"]["x"])
+
+
+def test_failed_job_records_traceback(tmp_path, toy_module, capsys, monkeypatch):
+
+    def boom(*a, **k):
+        raise RuntimeError("engine exploded")
+
+    from granjax.io import jobs
+    spec = jobs.get_job("toy_walk")
+    monkeypatch.setitem(jobs._REGISTRY, "toy_walk", type(spec)(name="toy_walk", func=boom, schema=spec.schema))
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: toy_walk\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 1
+    run = load_run(only_run(out))
+    assert run.status == "failed" and "RuntimeError: engine exploded" in run.record["error"]
+    assert "engine exploded" in capsys.readouterr().err
