@@ -1,0 +1,219 @@
+"""One LS-DEM time step: forces (contacts, walls, gravity, damping) and velocity Verlet.
+
+``step(state, contacts, templates, params) -> (state, contacts)`` is pure and
+jittable (brax / jax-md style): params is a traced pytree, so the step vmaps
+over a leading batch axis of (state, contacts, params) and differentiates
+w.r.t. stiffness, friction, level-set values and initial positions.
+
+Order inside a step (SPEC D2–D3): half kick with the stored forces, drift
+(translation; 2D angle / 3D principal-axis splitting rotation), contact
+detection and forces at the new configuration with the half-step velocities
+(tangential springs advance by v_t dt), damping, second half kick.
+Damping: contact damping from the restitution coefficients (`laws`), global
+viscous damping (−γ m v, −γ I ω) and Cundall's local non-viscous damping
+(F_k −= c|F_k| sign v_k, per component, on the total force including gravity,
+and the same on the world-frame torque).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from granjax.dem import laws
+from granjax.dem.contact import Contacts, narrow_phase, wall_phase
+from granjax.dem.integrate import (cross, drift_rotation, kick_rotation, omega_cross,
+                                   world_angular_velocity)
+from granjax.dem.state import Params, State
+
+
+@struct.dataclass
+class ContactForces:
+    """Per-contact output of the force evaluation (SPEC D7)."""
+
+    pairs: jnp.ndarray        # [P, 2] grain pairs (padding N)
+    force: jnp.ndarray        # [P, d] total contact force on i (−force on j), N
+    normal: jnp.ndarray       # [P] |F_n|, N
+    tangential: jnp.ndarray   # [P] |F_t|, N
+    point: jnp.ndarray        # [P, d] contact point, m
+    overlap: jnp.ndarray      # [P] overlap, m
+    touching: jnp.ndarray     # [P] bool
+    wall_force: jnp.ndarray   # [N, W, d] force of each wall on each grain, N
+    wall_normal: jnp.ndarray  # [N, W] |F_n| of each wall contact, N
+    wall_point: jnp.ndarray   # [N, W, d]
+    wall_overlap: jnp.ndarray  # [N, W] deepest node penetration, m
+    wall_touching: jnp.ndarray  # [N, W] bool
+    grain_normal: jnp.ndarray   # [N] F^n_i = Σ_j |F^n_ij| (grain–grain and walls), N
+    elastic_energy: jnp.ndarray  # [] J
+
+
+def _masses(state, templates):
+    m = templates.mass[state.template]
+    inertia = templates.inertia[state.template]
+    return m, inertia
+
+
+def _forces(state: State, contacts: Contacts, templates, params: Params, increment: bool):
+    n, d = state.x.shape
+    m, inertia = _masses(state, templates)
+    w_world = jax.vmap(world_angular_velocity)(state.orientation, state.w)
+    mobile = state.active & ~state.fixed
+    inv_m = jnp.where(mobile, 1.0 / m, 0.0)
+    pairs = contacts.pairs
+    valid = pairs[:, 0] < n
+    ic = jnp.minimum(pairs[:, 0], n - 1)
+    jc = jnp.minimum(pairs[:, 1], n - 1)
+    law = dict(k_ratio=params.k_s / params.k_n, e_n=params.e_n, e_t=params.e_t, dt=params.dt,
+               increment=increment)
+
+    # grain–grain
+    g = narrow_phase(state, contacts, templates, params)
+    vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
+    vj = state.v[jc] + omega_cross(w_world[jc], g.point - state.x[jc])
+    inv_sum = inv_m[ic] + inv_m[jc]
+    m_eff = jnp.where(inv_sum > 0, 1.0 / jnp.where(inv_sum > 0, inv_sum, 1.0), 0.0)
+    f_pair, ft, fn, fts = jax.vmap(lambda *a: laws.pair_law(*a, mu=params.mu, **law))(
+        g.f_el, g.k_eff, g.delta, vi - vj, m_eff, contacts.ft)
+    f_pair = jnp.where(valid[:, None], f_pair, 0.0)
+    extra = f_pair - g.f_el
+    t_i = g.torque_i + cross(g.point - state.x[ic], extra)
+    t_j = g.torque_j + cross(g.point - state.x[jc], -extra)
+    force = (jax.ops.segment_sum(f_pair, ic, num_segments=n, indices_are_sorted=True)
+             - jax.ops.segment_sum(f_pair, jc, num_segments=n))
+    torque = (jax.ops.segment_sum(t_i, ic, num_segments=n, indices_are_sorted=True)
+              + jax.ops.segment_sum(t_j, jc, num_segments=n))
+    fn_grain = (jax.ops.segment_sum(fn, ic, num_segments=n, indices_are_sorted=True)
+                + jax.ops.segment_sum(fn, jc, num_segments=n))
+
+    # grain–wall
+    nw = params.walls.n_walls
+    if nw > 0:
+        wg = wall_phase(state, templates, params)
+        vw = state.v[:, None, :] + omega_cross(
+            w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
+        m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
+        f_w, wft, fnw, _ = jax.vmap(jax.vmap(
+            lambda *a: laws.pair_law(*a, mu=params.mu_wall, **law)))(
+            wg.f_el, wg.k_eff, wg.delta, vw, m_w, contacts.wall_ft)
+        t_w = wg.torque_i + cross(wg.point - state.x[:, None, :], f_w - wg.f_el)
+        force = force + f_w.sum(1)
+        torque = torque + t_w.sum(1)
+        fn_grain = fn_grain + fnw.sum(1)
+        e_wall = wg.energy.sum()
+    else:
+        wg = None
+        f_w = jnp.zeros((n, 0, d), state.x.dtype)
+        fnw = jnp.zeros((n, 0), state.x.dtype)
+        wft = contacts.wall_ft
+        e_wall = 0.0
+
+    # body forces and damping
+    force = force + m[:, None] * params.gravity + state.f_ext
+    force = force - params.global_damping * m[:, None] * state.v
+    rot_mom = (inertia * state.w if d == 2
+               else jax.vmap(world_angular_velocity)(state.orientation, inertia * state.w))
+    torque = torque - params.global_damping * rot_mom
+    force = force - params.local_damping * jnp.abs(force) * jnp.sign(state.v)
+    torque = torque - params.local_damping * jnp.abs(torque) * jnp.sign(w_world)
+    keep = mobile[:, None]
+    force = jnp.where(keep, force, 0.0)
+    torque = jnp.where(mobile if d == 2 else keep, torque, 0.0)
+    out = ContactForces(
+        pairs=pairs, force=f_pair, normal=fn, tangential=fts, point=g.point, overlap=g.delta,
+        touching=fn > 0, wall_force=f_w, wall_normal=fnw,
+        wall_point=wg.point if wg is not None else jnp.zeros((n, 0, d), state.x.dtype),
+        wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
+        wall_touching=fnw > 0, grain_normal=fn_grain,
+        elastic_energy=g.energy.sum() + e_wall)
+    return force, torque, ft, wft, g.n_nodes, out
+
+
+def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
+    """Recompute ``state.force``/``torque`` at the current configuration without advancing springs."""
+    force, torque, *_ = _forces(state, contacts, templates, params, increment=False)
+    return state.replace(force=force, torque=torque)
+
+
+def contact_forces(state: State, contacts: Contacts, templates, params: Params) -> ContactForces:
+    """Per-contact forces, contact points, overlaps and per-grain F^n_i = Σ_j |F^n_ij| (SPEC D7).
+
+    Evaluated at the given state with the stored tangential history (not advanced).
+    """
+    return _forces(state, contacts, templates, params, increment=False)[-1]
+
+
+def step(state: State, contacts: Contacts, templates, params: Params):
+    """Advance one time step (velocity Verlet); returns (state, contacts). Pure, jittable."""
+    dt = params.dt
+    h = 0.5 * dt
+    m, inertia = _masses(state, templates)
+    mobile = state.active & ~state.fixed
+    d = state.dim
+    mob_v = mobile[:, None]
+    mob_w = mobile if d == 2 else mobile[:, None]
+    v_h = jnp.where(mob_v, state.v + h * state.force / m[:, None], 0.0)
+    w_h = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(
+        state.orientation, state.w, state.torque, inertia, h)
+    w_h = jnp.where(mob_w, w_h, 0.0)
+    x1 = jnp.where(mob_v, state.x + dt * v_h, state.x)
+    q1, w_h = jax.vmap(drift_rotation, in_axes=(0, 0, 0, None))(
+        state.orientation, w_h, inertia, dt)
+    q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
+    mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
+    force, torque, ft, wft, n_nodes, _ = _forces(mid, contacts, templates, params, True)
+    v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
+    w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
+    w1 = jnp.where(mob_w, w1, 0.0)
+    moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
+    contacts = contacts.replace(
+        ft=ft, wall_ft=wft, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
+        stale=contacts.stale | (moved > (0.5 * contacts.skin) ** 2))
+    state = state.replace(x=x1, orientation=q1, v=v1, w=w1, force=force, torque=torque,
+                          time=state.time + dt)
+    return state, contacts
+
+
+def energy(state: State, contacts: Contacts, templates, params: Params):
+    """(kinetic, gravitational potential, elastic contact energy), J (2D: per unit thickness).
+
+    Gravitational potential is −Σ m g·x; elastic is the node-law energy
+    Σ ½ k_n pen² w (both directions halved) of grain–grain and wall contacts.
+    """
+    from granjax.dem.state import kinetic_energy
+
+    m = templates.mass[state.template]
+    pot = -jnp.sum(jnp.where(state.active, m * (state.x @ params.gravity), 0.0))
+    el = contact_forces(state, contacts, templates, params).elastic_energy
+    return kinetic_energy(state, templates), pot, el
+
+
+def critical_dt(templates, params: Params, *, contact_fraction: float = 0.1) -> float:
+    """Critical time step estimate 2/ω_max of the stiffest single contact, s (SPEC D3).
+
+    k_eff: point law k_n; node law α k_n pen_ref^{α−1} × (``contact_fraction`` of
+    the grain's total node weight), pen_ref = 0.05 R_min. ω_max² = k_eff (2/m +
+    R²/I) with the smallest mass and inertia and the largest radius (translation
+    of two equal grains plus the rotation a contact at the bounding radius
+    drives). Also dt < 2/γ for the global viscous damping.
+    """
+    m = float(np.min(np.asarray(templates.mass)))
+    inertia = float(np.min(np.asarray(templates.inertia)))
+    r = float(np.max(np.asarray(templates.radius)))
+    kn = float(params.k_n)
+    if params.law == "point":
+        k = kn
+    else:
+        wsum = float(np.max(np.asarray(templates.node_weight).sum(1)))
+        alpha = params.hertz_exponent
+        pen = 0.05 * float(np.min(np.asarray(templates.radius)))
+        k = alpha * kn * pen ** (alpha - 1.0) * contact_fraction * wsum
+    omega = math.sqrt(k * (2.0 / m + r * r / inertia))
+    dt = 2.0 / omega
+    gd = float(params.global_damping)
+    if gd > 0:
+        dt = min(dt, 2.0 / gd)
+    return dt
