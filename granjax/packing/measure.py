@@ -166,16 +166,10 @@ class PackingFraction:
     """[N] bool, selected grains that were excluded."""
 
 
-def _polygon_areas(vertices: np.ndarray, regions: list[list[int]]) -> np.ndarray:
-    """Areas of convex 2D polygons given by unordered vertex index lists (shoelace after an angle sort)."""
-    if not regions:
+def _polygon_areas(vertices: np.ndarray, idx: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Areas of convex 2D polygons from padded vertex indices (shoelace after an angle sort)."""
+    if len(idx) == 0:
         return np.zeros(0)
-    k = max(len(r) for r in regions)
-    idx = np.zeros((len(regions), k), dtype=np.int64)
-    valid = np.zeros((len(regions), k), dtype=bool)
-    for i, r in enumerate(regions):
-        idx[i, : len(r)] = r
-        valid[i, : len(r)] = True
     p = vertices[idx]
     centre = (p * valid[..., None]).sum(1) / valid.sum(1, keepdims=True)
     ang = np.arctan2(p[..., 1] - centre[:, None, 1], p[..., 0] - centre[:, None, 0])
@@ -187,11 +181,6 @@ def _polygon_areas(vertices: np.ndarray, regions: list[list[int]]) -> np.ndarray
     p = np.where(valid[..., None], p, p[:, :1, :])
     q = np.roll(p, -1, axis=1)
     return 0.5 * np.abs((p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]).sum(1))
-
-
-def _polyhedron_volumes(vertices: np.ndarray, regions: list[list[int]]) -> np.ndarray:
-    """Volumes of convex 3D Voronoi regions (convex hull of each region's vertices)."""
-    return np.array([ConvexHull(vertices[r]).volume for r in regions])
 
 
 def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids=None, box=None,
@@ -209,6 +198,10 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
     reaches into the open space around the packing, e.g. a grain in a dip of the
     free surface), or when a cell vertex is farther than ``max_reach`` from the
     grain's centroid. Cells are never clipped.
+
+    Only the points near the selection are tessellated, in a ball grown until
+    every selected region is provably the same as in the diagram of all points
+    (see `_verified_voronoi`); a small RVE in a large packing is then cheap.
 
     Args:
       nodes: [N, M, d] surface nodes in the world frame, m (d = 2 or 3).
@@ -261,57 +254,107 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
     points = np.concatenate([pts[mask], cen[has_nodes]])
     if len(points) < d + 2:
         raise ValueError(f"need at least {d + 2} points for a {d}-D Voronoi tessellation, got {len(points)}")
-    vor = Voronoi(points)
-    point_region = np.asarray(vor.point_region)
-    regions = vor.regions
-    bounded = np.array([len(r) > 0 and -1 not in r for r in regions])
-    vert = np.asarray(vor.vertices)
-    v_out = np.zeros(len(vert), dtype=bool)
-    if b is not None:
-        v_out = np.any(vert < b[0] - tolerance, axis=1) | np.any(vert > b[1] + tolerance, axis=1)
+    if outside not in ("hull", None):
+        raise ValueError(f"outside must be 'hull' or None, got {outside!r}")
+    if max_reach is not None and not max_reach > 0:
+        raise ValueError(f"max_reach must be > 0, got {max_reach}")
+    hull_eq = None
     if outside == "hull":
         try:
-            hull = ConvexHull(cen[has_nodes])
+            hull_eq = ConvexHull(cen[has_nodes]).equations
         except Exception as err:  # Qhull: fewer than d+1 centroids or all in a plane / line
             raise ValueError("outside='hull' needs centroids spanning a full-dimensional convex hull; "
                              "pass outside=None for a degenerate arrangement") from err
-        v_out |= np.any(vert @ hull.equations[:, :d].T + hull.equations[:, d] > tolerance, axis=1)
-    elif outside is not None:
-        raise ValueError(f"outside must be 'hull' or None, got {outside!r}")
 
-    # regions shared by points of several grains (coincident nodes) are split evenly
-    pairs = np.unique(np.stack([point_region, owner], 1), axis=0)
-    share = np.bincount(pairs[:, 0], minlength=len(regions)).astype(np.float64)
-
-    in_sel = sel[pairs[:, 1]]
-    pairs = pairs[in_sel]
-    bad_region = ~bounded
-    for ri in np.unique(pairs[:, 0]):
-        if bounded[ri] and v_out[regions[ri]].any():
-            bad_region[ri] = True
-    if max_reach is not None:
-        if not max_reach > 0:
-            raise ValueError(f"max_reach must be > 0, got {max_reach}")
-        for ri, g in pairs:
-            if bounded[ri] and np.linalg.norm(vert[regions[ri]] - cen[g], axis=1).max() > max_reach:
-                bad_region[ri] = True
-    excluded = np.zeros(n, dtype=bool)
-    np.logical_or.at(excluded, pairs[:, 1], bad_region[pairs[:, 0]])
-    keep = ~excluded[pairs[:, 1]]
-    pairs = pairs[keep]
-    uniq = np.unique(pairs[:, 0])
-    measure = _polygon_areas if d == 2 else _polyhedron_volumes
-    region_size = np.zeros(len(regions))
-    region_size[uniq] = measure(vert, [regions[r] for r in uniq])
+    sel_pt = sel[owner]
     cell = np.full(n, np.nan)
+    excluded = np.zeros(n, dtype=bool)
+    if not sel_pt.any():
+        return PackingFraction(phi=float("nan"), n_counted=0, n_excluded=0, grain_area=0.0, cell_area=0.0,
+                               cell=cell, excluded=excluded)
+    vor, idx = _verified_voronoi(points, owner, sel_pt, cen)
+    sub_owner = owner[idx]
+    point_region = np.asarray(vor.point_region)
+    vert = np.asarray(vor.vertices)
+
+    # (region, grain) pairs of the selected grains, once each; a region shared by
+    # points of several grains (coincident nodes) is split evenly between them
+    n_reg = len(vor.regions)
+    key = np.unique(point_region[sel_pt[idx]].astype(np.int64) * n + sub_owner[sel_pt[idx]])
+    reg, grain = key // n, key % n
+    multi = np.bincount(point_region, minlength=n_reg) > 1
+    share = np.ones(n_reg)
+    if multi.any():
+        k2 = np.unique(point_region[multi[point_region]].astype(np.int64) * n + sub_owner[multi[point_region]])
+        share += np.maximum(np.bincount(k2 // n, minlength=n_reg) - 1, 0)
+
+    ridx, valid = _padded([vor.regions[r] for r in reg])
+    bad = ~valid.any(1) | ((ridx < 0) & valid).any(1)
+    v = vert[np.where(valid, np.maximum(ridx, 0), 0)]
+    out = np.zeros(valid.shape, dtype=bool)
+    if b is not None:
+        out |= np.any(v < b[0] - tolerance, axis=-1) | np.any(v > b[1] + tolerance, axis=-1)
+    if hull_eq is not None:
+        out |= np.any(v @ hull_eq[:, :d].T + hull_eq[:, d] > tolerance, axis=-1)
+    if max_reach is not None:
+        out |= np.linalg.norm(v - cen[grain][:, None, :], axis=-1) > max_reach
+    bad |= (out & valid).any(1)
+    np.logical_or.at(excluded, grain, bad)
+    keep = ~excluded[grain]
+    if d == 2:
+        size = _polygon_areas(vert, ridx[keep], valid[keep])
+    else:
+        size = np.array([ConvexHull(vert[r[m]]).volume for r, m in zip(ridx[keep], valid[keep])])
     counted = sel & ~excluded
     cell[counted] = 0.0
-    np.add.at(cell, pairs[:, 1], region_size[pairs[:, 0]] / share[pairs[:, 0]])
+    np.add.at(cell, grain[keep], size / share[reg[keep]])
     grain_area = float(areas[counted].sum())
     cell_area = float(cell[counted].sum())
     phi = grain_area / cell_area if counted.any() else float("nan")
     return PackingFraction(phi=phi, n_counted=int(counted.sum()), n_excluded=int(excluded.sum()),
                            grain_area=grain_area, cell_area=cell_area, cell=cell, excluded=excluded)
+
+
+def _padded(regions: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Ragged vertex index lists → (indices [R, K] padded with 0, valid [R, K])."""
+    k = max((len(r) for r in regions), default=0)
+    lens = np.fromiter((len(r) for r in regions), dtype=np.int64, count=len(regions))
+    valid = np.arange(k)[None, :] < lens[:, None]
+    idx = np.zeros((len(regions), k), dtype=np.int64)
+    if regions:
+        idx[valid] = np.fromiter((i for r in regions for i in r), dtype=np.int64, count=int(lens.sum()))
+    return idx, valid
+
+
+def _verified_voronoi(points, owner, sel_pt, cen):
+    """Voronoi diagram of the points near the selection, enlarged until provably exact.
+
+    Only points within R of the selection's centre are tessellated. A region of
+    the smaller diagram equals the full one if no left-out point is closer to
+    any of its vertices than the region's own point (a half-plane cut of a convex
+    region always contains one of its vertices); that holds when every vertex v
+    satisfies |v − centre| + |v − p| < R. Otherwise R grows (×2 margin) up to
+    the full point set. Returns (diagram, indices of the points used).
+    """
+    centre = points[sel_pt].mean(axis=0)
+    dist = np.linalg.norm(points - centre, axis=1)
+    r_sel = dist[sel_pt].max()
+    extent = max(float(np.linalg.norm(points - cen[owner], axis=1).max()), 1e-300)
+    margin = 4 * extent
+    while True:
+        use = dist <= r_sel + margin
+        idx = np.nonzero(use)[0]
+        vor = Voronoi(points[idx])
+        if use.all():
+            return vor, idx
+        loc = np.nonzero(sel_pt[idx])[0]
+        ridx, valid = _padded([vor.regions[r] for r in np.asarray(vor.point_region)[loc]])
+        if valid.any(1).all() and not ((ridx < 0) & valid).any():
+            v = np.asarray(vor.vertices)[ridx]
+            reach = np.linalg.norm(v - centre, axis=-1) + np.linalg.norm(v - points[idx][loc][:, None], axis=-1)
+            if np.all(np.where(valid, reach, 0.0) < r_sel + margin):
+                return vor, idx
+        margin *= 2
 
 
 # --------------------------------------------------------------------------- coordination number

@@ -148,6 +148,20 @@ def test_random_packing_matches_brute_force_cells(rng):
     assert abs(res.phi - areas[sel].sum() / raster[sel].sum()) < 5e-3
 
 
+def test_local_tessellation_equals_full(rng):
+    """A small RVE in a large packing tessellates only nearby points (grown until
+    provably exact); its cells must equal those of the full tessellation."""
+    c0 = hex_crystal(30, 30, r=1.0)
+    c = c0 + rng.uniform(-0.2, 0.2, c0.shape)
+    nodes, areas = disks(c, n=16, r=0.75)
+    sel = rve(c, diameter=10.0)
+    local = packing_fraction(nodes, None, areas, sel, centroids=c)
+    full = packing_fraction(nodes, None, areas, centroids=c)  # everything selected: one full diagram
+    assert local.n_excluded == 0 and local.n_counted == sel.sum()
+    # same regions from two Qhull runs on different point sets: rounding only
+    np.testing.assert_allclose(local.cell[sel], full.cell[sel], rtol=1e-12)
+
+
 def sphere_nodes():
     """96 unit vectors, invariant under the cube's symmetry group (needed for exactness)."""
     g = np.array([-0.75, -0.25, 0.25, 0.75])
