@@ -1,0 +1,164 @@
+"""Shape libraries: many clones for many targets, in one documented file format.
+
+File format (``.npz``, written atomically; load with `ShapeLibrary.load`):
+
+* ``outlines``  [K, n_samples, 2] float64 — grain outlines (spline samples), GA length unit.
+* ``control_points`` [K, n, 2] float64 — the GA's control points (Cartesian).
+* ``target``    [K, 3] — (R, C, A) asked for.
+* ``achieved``  [K, 3] — (R, C, A) measured on the outline.
+* ``cost``      [K], ``generations`` [K] int, ``success`` [K] bool, ``seed`` [K] int,
+  ``wall_time_s`` [K].
+* ``provenance_json`` — JSON string: granjax version, GA parameters, creation time,
+  the library's base seed.
+
+All clones of one library share ``n_samples`` and the control-point count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+import granjax
+from granjax.cloning.ga2d import CloneResult, GAParams, clone_2d
+
+_KEYS = ("outlines", "control_points", "target", "achieved", "cost", "generations", "success",
+         "seed", "wall_time_s")
+
+
+@dataclasses.dataclass
+class ShapeLibrary:
+    """A set of cloned 2D grains with their descriptors and provenance."""
+
+    outlines: np.ndarray
+    control_points: np.ndarray
+    target: np.ndarray
+    achieved: np.ndarray
+    cost: np.ndarray
+    generations: np.ndarray
+    success: np.ndarray
+    seed: np.ndarray
+    wall_time_s: np.ndarray
+    provenance: dict
+
+    def __len__(self) -> int:
+        return int(self.outlines.shape[0])
+
+    @classmethod
+    def from_results(cls, results: Sequence[CloneResult], provenance: dict | None = None):
+        if not results:
+            raise ValueError("a shape library needs at least one clone result")
+        return cls(
+            outlines=np.stack([r.outline for r in results]),
+            control_points=np.stack([r.control_points for r in results]),
+            target=np.asarray([r.target for r in results]),
+            achieved=np.asarray([r.achieved for r in results]),
+            cost=np.asarray([r.cost for r in results]),
+            generations=np.asarray([r.generations for r in results], dtype=np.int64),
+            success=np.asarray([r.success for r in results], dtype=bool),
+            seed=np.asarray([r.seed for r in results], dtype=np.int64),
+            wall_time_s=np.asarray([r.wall_time_s for r in results]),
+            provenance=dict(provenance or {}),
+        )
+
+    def save(self, path) -> Path:
+        """Write the library to ``path`` (.npz) atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {k: getattr(self, k) for k in _KEYS}
+        arrays["provenance_json"] = np.asarray(json.dumps(self.provenance))
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path) -> "ShapeLibrary":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"shape library {path} does not exist")
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in _KEYS + ("provenance_json",) if k not in z]
+            if missing:
+                raise ValueError(f"{path}: not a granjax shape library (missing {missing})")
+            data = {k: z[k] for k in _KEYS}
+            prov = json.loads(str(z["provenance_json"]))
+        return cls(**data, provenance=prov)
+
+    def select(self, mask) -> "ShapeLibrary":
+        mask = np.asarray(mask)
+        return dataclasses.replace(self, **{k: getattr(self, k)[mask] for k in _KEYS})
+
+    def templates(self, *, scale: float = 1.0, only_successful: bool = True, **kwargs):
+        """`GrainTemplates` of the clones (stacked), outlines scaled by ``scale``.
+
+        ``kwargs`` go to `granjax.shape.from_outline` (spacing, n_nodes, density).
+        """
+        from granjax.shape import from_outline, stack
+
+        lib = self.select(self.success) if only_successful else self
+        if len(lib) == 0:
+            raise ValueError("the shape library holds no successful clones")
+        return stack([from_outline(o * scale, **kwargs) for o in lib.outlines])
+
+
+def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None = None,
+                  progress: Callable[[int, int, CloneResult], None] | None = None) -> ShapeLibrary:
+    """Clone one grain per target (R, C, A); resumable when ``path`` is given.
+
+    Clone k uses seed ``base_seed + k`` so a library is reproducible and a
+    resumed library equals an uninterrupted one. With ``path``, finished clones
+    are saved every few clones (atomically) and a rerun skips them.
+    """
+    from granjax.cloning.ga2d import _seed_of
+
+    targets = [tuple(float(v) for v in t) for t in targets]
+    base_seed = _seed_of(key)
+    ga_params = dict(ga_params or {})
+    provenance = {
+        "granjax": granjax.__version__, "base_seed": base_seed,
+        "ga_params": dataclasses.asdict(GAParams(**ga_params)), "created": time.time(),
+    }
+    done: list[CloneResult] = []
+    lib = None
+    if path is not None and Path(path).exists():
+        lib = ShapeLibrary.load(path)
+        if lib.provenance.get("base_seed") != base_seed or lib.provenance.get("ga_params") != provenance["ga_params"]:
+            raise ValueError(f"{path}: existing library was made with another seed or GA parameters; "
+                             "use another path to start a new library")
+        n_done = len(lib)
+        if [tuple(t) for t in lib.target.tolist()] != targets[:n_done]:
+            raise ValueError(f"{path}: existing library's targets differ from the requested ones")
+        provenance = lib.provenance
+    n_done = 0 if lib is None else len(lib)
+    new: list[CloneResult] = []
+    for k in range(n_done, len(targets)):
+        res = clone_2d(targets[k], key=base_seed + k, **ga_params)
+        new.append(res)
+        if progress is not None:
+            progress(k + 1, len(targets), res)
+        if path is not None and (len(new) % 10 == 0 or k == len(targets) - 1):
+            lib_new = ShapeLibrary.from_results(new, provenance)
+            merged = lib_new if lib is None else _concat(lib, lib_new)
+            merged.save(path)
+    if not new:
+        return lib
+    lib_new = ShapeLibrary.from_results(new, provenance)
+    return lib_new if lib is None else _concat(lib, lib_new)
+
+
+def _concat(a: ShapeLibrary, b: ShapeLibrary) -> ShapeLibrary:
+    return dataclasses.replace(a, **{k: np.concatenate([getattr(a, k), getattr(b, k)]) for k in _KEYS})

@@ -1,0 +1,157 @@
+"""2D cloner (§5.1, eq 5.4): cost terms, variation operators, convergence, failure, reproducibility."""
+
+import random
+
+import numpy as np
+import pytest
+
+from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_library
+from granjax.cloning.cost import population_cost_fn
+from granjax.cloning.ga2d import _crossover, _ensure_creator, _mutate, initial_control_points, polar_to_xy
+from granjax.shape import descriptors2d as d2
+
+
+def _cost(xy, target, **kw):
+    f = population_cost_fn(GAParams(**kw))
+    c, terms = f(np.asarray(xy, dtype=np.float64)[None], np.asarray(target, dtype=np.float64))
+    return float(c[0]), {k: np.asarray(v)[0] for k, v in terms.items()}
+
+
+def test_initial_ellipse_has_target_area_and_aspect():
+    p = initial_control_points(0.5, 8, 300.0)
+    xy = polar_to_xy(p)
+    # 8 points on the ellipse b/a = 0.5, πab = 300: the points lie exactly on it.
+    a = np.sqrt(300 / (np.pi * 0.5))
+    b = 0.5 * a
+    np.testing.assert_allclose((xy[:, 0] / a) ** 2 + (xy[:, 1] / b) ** 2, 1.0, rtol=1e-12)
+
+
+def test_cost_is_squared_error_of_measured_descriptors():
+    xy = polar_to_xy(initial_control_points(0.6, 8, 300.0))
+    c0, t = _cost(xy, (0.5, 0.9, 0.4))
+    # No penalty is active on the smooth initial ellipse, so the cost is exactly
+    # the sum of squared descriptor errors (eq 5.4), up to float rounding.
+    assert t["n_sharp"] == 0 and not t["self_intersecting"] and not t["bottleneck"]
+    expected = (t["R"] - 0.5) ** 2 + (t["C"] - 0.9) ** 2 + (t["A"] - 0.4) ** 2
+    assert c0 == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # The spline through 8 points of an ellipse is convex (C = 1 up to the
+    # polygonal sampling, 1e-6) and has aspect ratio close to 0.6 (the spline
+    # through 8 points deviates from the ellipse by < 1 %).
+    assert t["C"] == pytest.approx(1.0, abs=1e-6)
+    assert t["A"] == pytest.approx(0.6, abs=0.01)
+
+
+def test_self_intersection_penalty_fires_only_on_crossing_outline():
+    xy = polar_to_xy(initial_control_points(0.8, 8, 300.0))
+    _, good = _cost(xy, (0.8, 1.0, 0.8))
+    bad = xy.copy()
+    bad[[2, 3]] = bad[[3, 2]]  # swapping two neighbours makes a figure-eight loop
+    c_bad, t_bad = _cost(bad, (0.8, 1.0, 0.8))
+    assert not good["self_intersecting"]
+    assert t_bad["self_intersecting"]
+    assert c_bad >= 100.0  # the penalty of eq 5.4 (100) is added
+
+
+def test_bottleneck_penalty_fires_on_a_waist():
+    xy = polar_to_xy(initial_control_points(0.7, 8, 300.0))
+    _, good = _cost(xy, (0.7, 1.0, 0.7))
+    waist = xy.copy()
+    # Pull the two points on the minor axis (θ = π/2, 3π/2; indices 2 and 6)
+    # to y = ±3: opposite points 6 apart < 7 length units.
+    waist[2] = [0.0, 3.0]
+    waist[6] = [0.0, -3.0]
+    _, t = _cost(waist, (0.7, 1.0, 0.7))
+    assert not good["bottleneck"]
+    assert t["bottleneck"]
+
+
+def test_sharp_corner_penalty_counts_corners():
+    # A thin spike: one control point pushed far out makes a corner whose
+    # radius of curvature is a small fraction of r_max.
+    xy = polar_to_xy(initial_control_points(1.0, 8, 300.0))
+    spiky = xy.copy()
+    spiky[0] *= 3.0
+    c, t = _cost(spiky, (1.0, 1.0, 1.0))
+    assert t["n_sharp"] >= 1
+    assert c >= 100.0 * t["n_sharp"]
+    _, round_t = _cost(xy, (1.0, 1.0, 1.0))
+    assert round_t["n_sharp"] == 0
+
+
+def test_variation_keeps_representation_valid():
+    _ensure_creator()
+    from deap import creator
+
+    rng = random.Random(3)
+    params = GAParams()
+    start = initial_control_points(0.5, 8, 300.0)
+    a = creator.GranjaxGrain([list(p) for p in start])
+    b = creator.GranjaxGrain([list(p) for p in start * [1.1, 1.0]])
+    for _ in range(200):
+        _mutate(a, rng, params)
+        _crossover(a, b, rng, params)
+    for ind in (a, b):
+        arr = np.asarray(list(ind))
+        # Still n points of (r, θ), r ≥ 0, finite: the outline (a periodic
+        # spline through them) is closed by construction.
+        assert arr.shape == (8, 2)
+        assert np.all(np.isfinite(arr)) and np.all(arr[:, 0] >= 0)
+
+
+def test_reachable_target_converges_and_remeasures():
+    target = (0.6, 0.95, 0.6)
+    res = clone_2d(target, key=1)
+    assert res.success
+    assert res.cost < 0.0005
+    assert res.cost_history[-1] == res.cost and np.all(np.diff(res.cost_history) <= 0)
+    # Independent re-measurement on the produced outline (500 spline samples,
+    # full resolution) agrees with what the GA recorded: R is re-fitted on a
+    # spline through the 500 samples instead of the 8 control points and C is
+    # evaluated on all samples instead of every 4th: both differences are
+    # well under 1e-2 (the GA tolerance allows errors of √0.0005 ≈ 0.022).
+    R, C, A = (float(v) for v in d2.descriptors_2d(res.outline))
+    assert R == pytest.approx(res.achieved[0], abs=1e-2)
+    assert C == pytest.approx(res.achieved[1], abs=1e-2)
+    assert A == pytest.approx(res.achieved[2], abs=1e-3)
+    err = np.sum((np.array([R, C, A]) - np.array(target)) ** 2)
+    assert err < 2e-3
+
+
+def test_clone_is_reproducible_for_a_seed():
+    a = clone_2d((0.4, 0.85, 0.7), key=7, max_generations=15)
+    b = clone_2d((0.4, 0.85, 0.7), key=7, max_generations=15)
+    np.testing.assert_array_equal(a.control_points, b.control_points)
+    np.testing.assert_array_equal(a.cost_history, b.cost_history)
+
+
+def test_unreachable_target_is_a_reported_failure():
+    # C = 0.7 with R = 1 and A = 1 cannot be reached (a strongly non-convex
+    # grain has concavities, so its corners cannot all be as round as the
+    # inscribed circle); the GA must end with success=False, not raise or hang.
+    res = clone_2d((1.0, 0.7, 1.0), key=0, max_generations=25)
+    assert not res.success
+    assert res.generations == 25
+    assert res.cost > 0.0005
+
+
+def test_bad_targets_and_params_are_errors():
+    with pytest.raises(ValueError, match="target"):
+        clone_2d((0.5, 1.2, 0.5), key=0)
+    with pytest.raises(ValueError, match="population"):
+        clone_2d((0.5, 0.9, 0.5), key=0, population=7)
+
+
+def test_library_save_load_and_resume(tmp_path):
+    targets = [(0.6, 0.95, 0.6), (0.5, 0.9, 0.5), (0.7, 0.97, 0.8)]
+    kw = dict(max_generations=20)
+    full = clone_library(targets, key=11, ga_params=kw)
+    path = tmp_path / "lib.npz"
+    # An "interrupted" run that finished only the first clone, then a resume.
+    clone_library(targets[:1], key=11, path=path, ga_params=kw)
+    resumed = clone_library(targets, key=11, path=path, ga_params=kw)
+    np.testing.assert_array_equal(resumed.outlines, full.outlines)
+    loaded = ShapeLibrary.load(path)
+    np.testing.assert_array_equal(loaded.achieved, full.achieved)
+    assert loaded.provenance["base_seed"] == 11
+    with pytest.raises(ValueError, match="seed"):
+        clone_library(targets, key=12, path=path, ga_params=kw)
