@@ -360,7 +360,7 @@ def _spline_samples(p, n_samples: int, smoothing):
 
     knots = jnp.concatenate([jnp.zeros((1,), p.dtype), jnp.cumsum(h)[:-1]])
     t = jnp.arange(n_samples, dtype=p.dtype) * (perimeter / n_samples)
-    j = jnp.clip(jnp.searchsorted(knots, t, side="right") - 1, 0, n - 1)
+    j = jnp.clip(jnp.searchsorted(knots, t, side="right", method="compare_all") - 1, 0, n - 1)
     jn = (j + 1) % n
     hj = h[j][:, None]
     bw = ((t - knots[j])[:, None]) / hj
@@ -567,7 +567,7 @@ def _inscribed_kernel(p, *, n_samples):
     h = jnp.sqrt(jnp.sum(seg * seg, axis=-1))
     knots = jnp.concatenate([jnp.zeros((1,), q.dtype), jnp.cumsum(h)])
     t = (jnp.arange(n_samples, dtype=q.dtype) + 0.5) * (knots[-1] / n_samples)
-    j = jnp.clip(jnp.searchsorted(knots, t, side="right") - 1, 0, q.shape[0] - 1)
+    j = jnp.clip(jnp.searchsorted(knots, t, side="right", method="compare_all") - 1, 0, q.shape[0] - 1)
     w = ((t - knots[j]) / h[j])[:, None]
     x = q[j] + w * seg[j]
     tangent = seg[j] / h[j][:, None]
