@@ -441,7 +441,7 @@ def _three_disk_boundary(radius, offset):
 
 def _check_clump(radius, offset):
     radius = _positive("radius", radius)
-    offset = 0.6 * radius if offset is None else float(offset)
+    offset = 0.8 * radius if offset is None else float(offset)
     if not (0 < offset < radius):
         raise ValueError(f"offset (centre-to-disk-centre distance) must be in (0, radius={radius}) "
                          f"so the disks overlap and cover the centre, got {offset}")
@@ -457,7 +457,8 @@ def three_disk_clump_outline(radius: float, offset: float | None = None, n: int 
 def three_disk_clump(radius: float, offset: float | None = None, *, n_nodes: int | None = None,
                      spacing: float | None = None, density: float = DEFAULT_DENSITY) -> GrainTemplates:
     """A non-convex clump: the union of three disks of ``radius`` whose centres are ``offset``
-    from the clump centre at 90°, 210°, 330° (default offset 0.6·radius; 0 < offset < radius).
+    from the clump centre at 90°, 210°, 330° (default offset 0.8·radius, convexity 0.955;
+    0 < offset < radius).
 
     The boundary is three circular arcs: Φ is the exact distance to them, signed
     by exact membership in the union; area and inertia by Green's theorem on the
