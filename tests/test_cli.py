@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -183,6 +182,7 @@ def test_interrupt_marks_record_and_resume_equals_uninterrupted(tmp_path, toy_mo
     assert main(["run", str(cfg), "--out", str(out), "--name", "cut", "--quiet", "--set", "stop_at=5"]) == 130
     cut = load_run(out / "cut")
     assert cut.status == "interrupted" and cut.record["error"] == "KeyboardInterrupt"
+    assert cut.record["last_checkpoint"] == "ckpt_0000000005.npz"
     assert sorted(p.name for p in (out / "cut" / "checkpoints").iterdir())[-1] == "ckpt_0000000005.npz"
     assert "final" not in cut.arrays and cut.results == {}
     assert main(["run", "--resume", str(out / "cut"), "--set", "stop_at=null", "--quiet"]) == 0

@@ -286,6 +286,8 @@ def run_config(config: str | Path | None = None, *, out: str | Path = "runs",
         err.add_note(f"run folder: {run.path}")
         prog.close()
         run.add_timing("job_s", time.perf_counter() - t0)
+        last = run.latest_checkpoint()
+        run.update_record(last_checkpoint=None if last is None else last.name)
         run.set_status("interrupted", error="SIGTERM" if isinstance(err, _Terminated) else "KeyboardInterrupt")
         raise
     except BaseException as err:

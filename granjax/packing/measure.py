@@ -11,7 +11,7 @@ touches) and §5.5 "Determination of RVE size" (SPEC P2, P3).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import ConvexHull, Voronoi
@@ -160,9 +160,9 @@ class PackingFraction:
     """Σ grain area (2D) / volume (3D) of the counted grains."""
     cell_area: float
     """Σ set-Voronoi cell area / volume of the counted grains."""
-    cell: np.ndarray
+    cell: np.ndarray = field(repr=False)
     """[N] cell area / volume per grain (NaN where not computed or excluded)."""
-    excluded: np.ndarray
+    excluded: np.ndarray = field(repr=False)
     """[N] bool, selected grains that were excluded."""
 
 

@@ -105,7 +105,7 @@ def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, 
                             linestyle="--", linewidth=1.5))
     if labels is not None:
         ax.legend(handles=[Patch(facecolor=palette[i], edgecolor=edgecolor, label=str(lab))
-                           for i, lab in enumerate(labels)], loc="upper right", fontsize="small")
+                           for i, lab in enumerate(labels)], loc="best", fontsize="small")
     ax.set_aspect("equal")
     ax.autoscale_view()
     ax.set_xlabel("x (m)")
