@@ -231,8 +231,10 @@ def principal_curvatures(vertices, faces, *, scale: float | None = None):
 
     The length scale (§3.1: the distance between the point of interest and
     its reference points) is ``scale``: the reference points are the
-    vertices within Euclidean distance ``scale`` (plus the 1-ring) on the
-    same side (n_i·n_j > 0). ``scale=None`` uses the 2-ring, i.e. a scale of
+    vertices within Euclidean distance ``scale`` on the same side
+    (n_i·n_j > 0), always including the 1-ring (so a scale below the edge
+    length means the 1-ring; a vertex with fewer than 5 reference points is
+    a ValueError). ``scale=None`` uses the 2-ring, i.e. a scale of
     about twice the mesh's edge length: the mesh coarseness sets the scale,
     as in the thesis's multi-resolution meshes. Accuracy on the test
     meshes is stated in tests/shape/test_descriptors_3d.py.
