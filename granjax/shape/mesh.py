@@ -463,8 +463,7 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
                 f"grid too coarse for the grain: spacing {h:.4g} leaves fewer than 4 cells "
                 f"across the inscribed diameter {2 * r_in:.4g}; use spacing <= {r_in / 2:.4g}")
         origin, phi = sample(h)
-    # Φ is 1-Lipschitz: the true inscribed radius is at most −min Φ + h√3/2.
-    r_in_max = -phi.min() + 0.5 * np.sqrt(3) * h if r_in is None else r_in
+    r_in_max = _inscribed_radius_bound(sdf_world, phi, origin, h, R, c) if r_in is None else r_in
     if h > r_in_max / 2:
         raise ValueError(
             f"grid too coarse for the grain: spacing {h:.4g} leaves fewer than 4 cells across "
@@ -476,6 +475,25 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
     tmpl = make_template(phi, origin, h, nodes, node_weight, volume, inertia,
                          density=density, radius=radius)
     return tmpl, c, R
+
+
+def _inscribed_radius_bound(sdf_world, phi, origin, h, R, c):
+    """Upper bound on the inscribed radius: −min Φ refined on two finer local grids.
+
+    Φ is 1-Lipschitz, so the deepest point is within (√3/2)·step of a sample of
+    each local grid (step h/2, then h/4, around the current deepest sample) and
+    the true inscribed radius is at most −min + (√3/2)·h/4.
+    """
+    idx = np.unravel_index(np.argmin(phi), phi.shape)
+    best, depth = origin + h * np.asarray(idx), -phi.min()
+    offs = np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for step in (h / 2, h / 4):
+        pts = best + step * offs
+        vals = sdf_world(pts @ R.T + c)
+        k = int(np.argmin(vals))
+        if -vals[k] > depth:
+            best, depth = pts[k], -vals[k]
+    return depth + 0.5 * np.sqrt(3) * h / 4
 
 
 def default_n_nodes(area, h):
