@@ -234,3 +234,20 @@ def test_failed_job_records_traceback(tmp_path, toy_module, capsys, monkeypatch)
     run = load_run(only_run(out))
     assert run.status == "failed" and "RuntimeError: engine exploded" in run.record["error"]
     assert "engine exploded" in capsys.readouterr().err
+
+
+def test_progress_line_format():
+    import io
+    from granjax.io import Progress
+
+    buf = io.StringIO()  # not a terminal: one full line per update
+    prog = Progress("pack", stream=buf, log_interval=0.0)
+    prog.t0 -= 10.0  # pretend 10 s have passed
+    prog(25, 100, "settling")
+    prog(100, 100)
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("[pack]   25.0% 25/100  eta 30 s")  # 10 s for 25 %: 30 s to go
+    assert lines[0].endswith("settling") and lines[1].startswith("[pack]  100.0% 100/100")
+    quiet = io.StringIO()
+    Progress("pack", stream=quiet, enabled=False)(1, 2)
+    assert quiet.getvalue() == ""

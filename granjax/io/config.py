@@ -206,7 +206,9 @@ def _range_text(meta: Mapping) -> str:
 
 
 def _type_name(tp) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+    if typing.get_origin(tp) is None and hasattr(tp, "__name__"):
+        return tp.__name__
+    return re.sub(r"\b(?:[A-Za-z_]\w*\.)+(\w+)", r"\1", str(tp)).replace("NoneType", "None")
 
 
 class _Ctx:
@@ -438,4 +440,8 @@ def describe(schema, indent: int = 0) -> str:
         lines.append(text.rstrip())
         if dataclasses.is_dataclass(tp):
             lines.append(describe(tp, indent + 2))
+        elif typing.get_origin(tp) in (tuple, list) and typing.get_args(tp) \
+                and dataclasses.is_dataclass(typing.get_args(tp)[0]):
+            lines.append(f"{' ' * (indent + 2)}each entry:")
+            lines.append(describe(typing.get_args(tp)[0], indent + 4))
     return "\n".join(lines)
