@@ -265,7 +265,7 @@ class BroadPhase:
         cap = self.capacity
         if cap is None:
             _, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=1)
-            cap = max(int(math.ceil(1.25 * int(needed))) + 8, 8)
+            cap = max(int(math.ceil(1.25 * int(needed))) + 2, 1)
             self.capacity = cap
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap)
         if int(needed) > cap:
@@ -287,7 +287,7 @@ class BroadPhase:
         margin = SOFT_MARGIN * params.smooth_eps
         if self.node_capacity is None:
             cnt = int(self._count_nodes(state, pairs, self.templates, smooth_margin=margin))
-            self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 256)
+            self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),

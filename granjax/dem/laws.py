@@ -85,7 +85,9 @@ def impact_restitution(beta: float, p: float, *, return_duration: bool = False):
     def ev(t, y):
         # After the first instant the contact ends when the total force drops to 0
         # while separating (free flight from then on, see module docstring).
-        return force(y[0], y[1]) if t > 0 else 1.0
+        if t <= 0:
+            return 1.0
+        return y[0] if y[0] < 0 else force(y[0], y[1])
 
     ev.terminal = True
     ev.direction = -1
