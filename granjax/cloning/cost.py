@@ -32,7 +32,7 @@ from granjax.shape import descriptors2d as d2
 
 
 def population_cost_fn(params):
-    """A jitted ``f(control_xy [P, n, 2], target [3]) -> (cost [P], terms)``.
+    """A jitted ``f(control_xy [P, n, 2], target [P, 3] or [3]) -> (cost [P], terms)``.
 
     ``terms`` holds per-individual R, C, A, n_sharp, self_intersecting and
     bottleneck ([P] each) and the sampled outlines ([P, n_samples, 2]).
@@ -57,7 +57,8 @@ def population_cost_fn(params):
         opposite = jnp.roll(xy, -(n // 2), axis=1)
         gap = jnp.min(jnp.linalg.norm(xy - opposite, axis=-1), axis=1)
         bottleneck = gap < bn
-        cost = ((C - target[1]) ** 2 + (R - target[0]) ** 2 + (A - target[2]) ** 2
+        target = jnp.broadcast_to(target, (xy.shape[0], 3))
+        cost = ((C - target[:, 1]) ** 2 + (R - target[:, 0]) ** 2 + (A - target[:, 2]) ** 2
                 + penalty * (n_sharp + si.astype(xy.dtype) + bottleneck.astype(xy.dtype)))
         # A degenerate individual (e.g. all points collapsed) can give NaN
         # descriptors; it must lose every tournament, not poison the minimum.

@@ -179,58 +179,91 @@ def _pairwise_tournament(population, rng: random.Random):
     return [w for w in winners for _ in range(2)]
 
 
-class _Evaluator:
-    """Evaluates the cost of a whole population in one vectorised call."""
+def _evaluate(fn, populations, targets):
+    """Cost of several populations in one vectorised call.
 
-    def __init__(self, target, params: GAParams):
+    ``populations``: list of K lists of individuals (equal control-point
+    count); ``targets``: [K, 3]. Sets each individual's fitness and returns
+    per-population (costs [P], terms) tuples. The stacked batch is padded to
+    a multiple of 64 individuals so that shrinking batches (finished GAs drop
+    out) reuse a handful of compiled shapes.
+    """
+    sizes = [len(p) for p in populations]
+    polar = np.asarray([list(ind) for pop in populations for ind in pop], dtype=np.float64)
+    tgt = np.repeat(np.asarray(targets, dtype=np.float64), sizes, axis=0)
+    total = polar.shape[0]
+    padded = -(-total // 64) * 64
+    if padded > total:
+        polar = np.concatenate([polar, np.repeat(polar[-1:], padded - total, axis=0)])
+        tgt = np.concatenate([tgt, np.repeat(tgt[-1:], padded - total, axis=0)])
+    costs, terms = fn(polar_to_xy(polar), tgt)
+    costs = np.asarray(costs)[:total]
+    terms = {k: np.asarray(v)[:total] for k, v in terms.items()}
+    out, o = [], 0
+    for pop, n in zip(populations, sizes):
+        c = costs[o:o + n]
+        for ind, ci in zip(pop, c):
+            ind.fitness.values = (float(ci),)
+        out.append((c, {k: v[o:o + n] for k, v in terms.items()}))
+        o += n
+    return out
+
+
+class _Run:
+    """The state of one GA (one target), advanced in lockstep with others."""
+
+    def __init__(self, target, start_polar, params: GAParams, rng: random.Random, history: list):
         self.target = np.asarray(target, dtype=np.float64)
         self.params = params
-        self.fn = cost_mod.population_cost_fn(params)
+        self.rng = rng
+        self.history = history
+        self.toolbox = base.Toolbox()
+        self.toolbox.register("mutate", _mutate, rng=rng, params=params)
+        self.toolbox.register("mate", _crossover, rng=rng, params=params)
+        self.pop = [creator.GranjaxGrain([list(p) for p in start_polar])
+                    for _ in range(params.population)]
+        self.best = None
+        self.best_terms = None
+        self.generations = -1  # the evaluation of the initial population makes it 0
 
-    def __call__(self, population):
-        polar = np.asarray([list(ind) for ind in population], dtype=np.float64)
-        xy = polar_to_xy(polar)
-        costs, terms = self.fn(xy, self.target)
-        costs = np.asarray(costs)
-        for ind, c in zip(population, costs):
-            ind.fitness.values = (float(c),)
-        return costs, {k: np.asarray(v) for k, v in terms.items()}
+    @property
+    def done(self) -> bool:
+        return self.generations >= 0 and (self.history[-1] < self.params.tolerance
+                                          or self.generations >= self.params.max_generations)
 
-    def outline(self, polar) -> np.ndarray:
-        """[n_samples, 2] the grain outline of one individual (spline samples)."""
-        _, terms = self.fn(polar_to_xy(np.asarray(polar))[None], self.target)
-        return np.asarray(terms["samples"][0])
-
-
-def _run_ga(target, start_polar, params: GAParams, rng: random.Random, history: list):
-    _ensure_creator()
-    evaluate = _Evaluator(target, params)
-    pop = [creator.GranjaxGrain([list(p) for p in start_polar]) for _ in range(params.population)]
-    toolbox = base.Toolbox()
-    toolbox.register("mutate", _mutate, rng=rng, params=params)
-    toolbox.register("mate", _crossover, rng=rng, params=params)
-    costs, terms = evaluate(pop)
-    history.append(float(costs.min()))
-    best = int(np.argmin(costs))
-    best_ind, best_terms = toolbox.clone(pop[best]), {k: v[best] for k, v in terms.items()}
-    gens = 0
-    while history[-1] >= params.tolerance and gens < params.max_generations:
-        gens += 1
-        offspring = [toolbox.clone(ind) for ind in _pairwise_tournament(pop, rng)]
-        rng.shuffle(offspring)
+    def propose(self):
+        """Offspring of the current population (selection, crossover, mutation)."""
+        if self.generations < 0:
+            return self.pop
+        offspring = [self.toolbox.clone(ind) for ind in _pairwise_tournament(self.pop, self.rng)]
+        self.rng.shuffle(offspring)
         for a, b in zip(offspring[0::2], offspring[1::2]):
-            if rng.random() < params.p_crossover:
-                toolbox.mate(a, b)
+            if self.rng.random() < self.params.p_crossover:
+                self.toolbox.mate(a, b)
         for ind in offspring:
-            if rng.random() < params.p_mutate:
-                toolbox.mutate(ind)
-        pop = offspring
-        costs, terms = evaluate(pop)
-        best = int(np.argmin(costs))
-        if costs[best] <= best_ind.fitness.values[0]:
-            best_ind, best_terms = toolbox.clone(pop[best]), {k: v[best] for k, v in terms.items()}
-        history.append(float(best_ind.fitness.values[0]))
-    return np.asarray(list(best_ind)), best_terms, gens
+            if self.rng.random() < self.params.p_mutate:
+                self.toolbox.mutate(ind)
+        return offspring
+
+    def accept(self, offspring, costs, terms):
+        self.pop = offspring
+        self.generations += 1
+        k = int(np.argmin(costs))
+        if self.best is None or costs[k] <= self.best.fitness.values[0]:
+            self.best = self.toolbox.clone(offspring[k])
+            self.best_terms = {name: v[k] for name, v in terms.items()}
+        self.history.append(float(self.best.fitness.values[0]))
+
+
+def _run_lockstep(runs: list, fn):
+    """Advance all runs a generation at a time, one cost call per generation."""
+    active = [r for r in runs if not r.done]
+    while active:
+        proposals = [r.propose() for r in active]
+        results = _evaluate(fn, proposals, [r.target for r in active])
+        for r, prop, (c, t) in zip(active, proposals, results):
+            r.accept(prop, c, t)
+        active = [r for r in active if not r.done]
 
 
 def clone_2d(target, *, key: int | Any, **ga_params) -> CloneResult:
@@ -238,39 +271,70 @@ def clone_2d(target, *, key: int | Any, **ga_params) -> CloneResult:
 
     Args:
       target: (R, C, A), each in (0, 1].
-      key: an int seed or a JAX PRNG key (its first word seeds the host RNG).
+      key: an int seed or a JAX PRNG key (its last word seeds the host RNG).
       **ga_params: overrides of `GAParams` fields.
 
     Returns a `CloneResult`; a target the GA cannot reach within
     ``max_generations`` ends with ``success=False`` (never an exception).
     """
+    return clone_batch([target], seeds=[_seed_of(key)], **ga_params)[0]
+
+
+def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
+    """Clone one grain per target, all GAs advanced in lockstep.
+
+    Each generation evaluates the populations of every unfinished GA in one
+    vectorised cost call, so K clones cost far less than K separate runs.
+    GA k has its own host RNG seeded with ``seeds[k]``; its grain equals
+    ``clone_2d(targets[k], key=seeds[k])``: an individual's cost depends on
+    its batch only through rounding (~1e-16 relative), which does not change
+    the GA's decisions except in an exact tie (checked by a test). ``wall_time_s`` of each result is
+    the batch's wall time divided by the number of clones.
+    """
     params = GAParams(**ga_params)
-    target = tuple(float(t) for t in target)
-    if len(target) != 3 or not all(0 < t <= 1 for t in target):
-        raise ValueError(f"target (R, C, A) = {target}: expected three values in (0, 1]")
-    seed = _seed_of(key)
-    rng = random.Random(seed)
+    targets = [tuple(float(t) for t in tgt) for tgt in targets]
+    seeds = [int(s) for s in seeds]
+    if len(seeds) != len(targets):
+        raise ValueError(f"clone_batch: {len(targets)} targets but {len(seeds)} seeds")
+    for tgt in targets:
+        if len(tgt) != 3 or not all(0 < t <= 1 for t in tgt):
+            raise ValueError(f"target (R, C, A) = {tgt}: expected three values in (0, 1]")
+    _ensure_creator()
     t0 = time.perf_counter()
-    history: list[float] = []
-    start = initial_control_points(target[2], params.n_points, params.area)
-    best, terms, gens = _run_ga(target, start, params, rng, history)
-    if params.refine_points and history[-1] < params.tolerance:
-        dense = _resample(terms["samples"], params.refine_points)
-        polar = np.stack([np.linalg.norm(dense, axis=1), np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
+    histories = [[] for _ in targets]
+    runs = [_Run(tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
+                 random.Random(seed), hist) for tgt, seed, hist in zip(targets, seeds, histories)]
+    _run_lockstep(runs, cost_mod.population_cost_fn(params))
+    gens = [r.generations for r in runs]
+    if params.refine_points:
         fine = dataclasses.replace(params, n_points=params.refine_points, refine_points=0,
                                    sigma_r=params.sigma_r / 2)
-        best, terms, g2 = _run_ga(target, polar, fine, rng, history)
-        gens += g2
-    xy = polar_to_xy(best)
-    outline = np.asarray(terms["samples"])
-    achieved = (float(terms["R"]), float(terms["C"]), float(terms["A"]))
-    penalties = float(terms["n_sharp"]) + float(terms["self_intersecting"]) + float(terms["bottleneck"])
-    return CloneResult(
-        target=target, achieved=achieved, cost=history[-1], cost_history=np.asarray(history),
-        generations=gens, success=bool(history[-1] < params.tolerance and penalties == 0),
-        seed=seed, wall_time_s=time.perf_counter() - t0, control_points=xy, outline=outline,
-        params=params,
-    )
+        stage2 = {}
+        for k, r in enumerate(runs):
+            if r.history[-1] < params.tolerance:
+                dense = _resample(r.best_terms["samples"], params.refine_points)
+                polar = np.stack([np.linalg.norm(dense, axis=1),
+                                  np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
+                # The refined stage starts over with its own tolerance check, so
+                # the coarse stage's final cost is dropped from its history.
+                stage2[k] = _Run(r.target, polar, fine, r.rng, r.history)
+        _run_lockstep(list(stage2.values()), cost_mod.population_cost_fn(fine))
+        for k, r2 in stage2.items():
+            runs[k] = r2
+            gens[k] += r2.generations
+    wall = time.perf_counter() - t0
+    results = []
+    for r, tgt, seed, g in zip(runs, targets, seeds, gens):
+        t = r.best_terms
+        penalties = float(t["n_sharp"]) + float(t["self_intersecting"]) + float(t["bottleneck"])
+        results.append(CloneResult(
+            target=tgt, achieved=(float(t["R"]), float(t["C"]), float(t["A"])),
+            cost=r.history[-1], cost_history=np.asarray(r.history), generations=g,
+            success=bool(r.history[-1] < r.params.tolerance and penalties == 0), seed=seed,
+            wall_time_s=wall / len(runs), control_points=polar_to_xy(np.asarray(list(r.best))),
+            outline=np.asarray(t["samples"]), params=params,
+        ))
+    return results
 
 
 def _resample(outline: np.ndarray, n: int) -> np.ndarray:

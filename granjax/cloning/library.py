@@ -27,7 +27,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 import granjax
-from granjax.cloning.ga2d import CloneResult, GAParams, clone_2d
+from granjax.cloning.ga2d import CloneResult, GAParams, clone_batch
 
 _KEYS = ("outlines", "control_points", "target", "achieved", "cost", "generations", "success",
          "seed", "wall_time_s")
@@ -116,13 +116,18 @@ class ShapeLibrary:
 
 
 def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None = None,
+                  batch_size: int = 32,
                   progress: Callable[[int, int, CloneResult], None] | None = None) -> ShapeLibrary:
     """Clone one grain per target (R, C, A); resumable when ``path`` is given.
 
-    Clone k uses seed ``base_seed + k`` so a library is reproducible and a
-    resumed library equals an uninterrupted one. With ``path``, finished clones
-    are saved every few clones (atomically) and a rerun skips them.
+    Targets are cloned ``batch_size`` at a time with `clone_batch` (all GAs of
+    a batch share one vectorised cost call per generation). Clone k uses seed
+    ``base_seed + k``, so a library is reproducible and a resumed library
+    equals an uninterrupted one. With ``path``, the library is saved
+    (atomically) after every batch and a rerun skips the clones it holds.
     """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     from granjax.cloning.ga2d import _seed_of
 
     targets = [tuple(float(v) for v in t) for t in targets]
@@ -132,7 +137,6 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
         "granjax": granjax.__version__, "base_seed": base_seed,
         "ga_params": dataclasses.asdict(GAParams(**ga_params)), "created": time.time(),
     }
-    done: list[CloneResult] = []
     lib = None
     if path is not None and Path(path).exists():
         lib = ShapeLibrary.load(path)
@@ -145,15 +149,16 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
         provenance = lib.provenance
     n_done = 0 if lib is None else len(lib)
     new: list[CloneResult] = []
-    for k in range(n_done, len(targets)):
-        res = clone_2d(targets[k], key=base_seed + k, **ga_params)
-        new.append(res)
+    for k0 in range(n_done, len(targets), batch_size):
+        ks = range(k0, min(k0 + batch_size, len(targets)))
+        batch = clone_batch([targets[k] for k in ks], seeds=[base_seed + k for k in ks], **ga_params)
+        new.extend(batch)
         if progress is not None:
-            progress(k + 1, len(targets), res)
-        if path is not None and (len(new) % 10 == 0 or k == len(targets) - 1):
+            for k, res in zip(ks, batch):
+                progress(k + 1, len(targets), res)
+        if path is not None:
             lib_new = ShapeLibrary.from_results(new, provenance)
-            merged = lib_new if lib is None else _concat(lib, lib_new)
-            merged.save(path)
+            (lib_new if lib is None else _concat(lib, lib_new)).save(path)
     if not new:
         return lib
     lib_new = ShapeLibrary.from_results(new, provenance)

@@ -5,7 +5,7 @@ import random
 import numpy as np
 import pytest
 
-from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_library
+from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_batch, clone_library
 from granjax.cloning.cost import population_cost_fn
 from granjax.cloning.ga2d import _crossover, _ensure_creator, _mutate, initial_control_points, polar_to_xy
 from granjax.shape import descriptors2d as d2
@@ -124,6 +124,19 @@ def test_clone_is_reproducible_for_a_seed():
     np.testing.assert_array_equal(a.cost_history, b.cost_history)
 
 
+def test_lockstep_batch_equals_separate_runs():
+    targets = [(0.4, 0.85, 0.7), (0.6, 0.95, 0.6), (0.8, 0.98, 0.9)]
+    batch = clone_batch(targets, seeds=[5, 6, 7], max_generations=12)
+    for tgt, seed, res in zip(targets, [5, 6, 7], batch):
+        alone = clone_2d(tgt, key=seed, max_generations=12)
+        # Same seed, same operators. XLA may vectorise a batch of 64 and a
+        # batch of 192 differently, so costs agree to rounding (1e-16 relative
+        # seen; 1e-12 allowed), and the GA takes the same decisions: the
+        # control points (made by the RNG alone) are bit-identical.
+        np.testing.assert_allclose(res.cost_history, alone.cost_history, rtol=1e-12)
+        np.testing.assert_array_equal(res.control_points, alone.control_points)
+
+
 def test_unreachable_target_is_a_reported_failure():
     # C = 0.7 with R = 1 and A = 1 cannot be reached (a strongly non-convex
     # grain has concavities, so its corners cannot all be as round as the
@@ -144,11 +157,11 @@ def test_bad_targets_and_params_are_errors():
 def test_library_save_load_and_resume(tmp_path):
     targets = [(0.6, 0.95, 0.6), (0.5, 0.9, 0.5), (0.7, 0.97, 0.8)]
     kw = dict(max_generations=20)
-    full = clone_library(targets, key=11, ga_params=kw)
+    full = clone_library(targets, key=11, ga_params=kw, batch_size=2)
     path = tmp_path / "lib.npz"
     # An "interrupted" run that finished only the first clone, then a resume.
     clone_library(targets[:1], key=11, path=path, ga_params=kw)
-    resumed = clone_library(targets, key=11, path=path, ga_params=kw)
+    resumed = clone_library(targets, key=11, path=path, ga_params=kw, batch_size=2)
     np.testing.assert_array_equal(resumed.outlines, full.outlines)
     loaded = ShapeLibrary.load(path)
     np.testing.assert_array_equal(loaded.achieved, full.achieved)
