@@ -164,7 +164,10 @@ def test_library_save_load_and_resume(tmp_path):
     resumed = clone_library(targets, key=11, path=path, ga_params=kw, batch_size=2)
     np.testing.assert_array_equal(resumed.outlines, full.outlines)
     loaded = ShapeLibrary.load(path)
-    np.testing.assert_array_equal(loaded.achieved, full.achieved)
+    # Descriptors are recomputed in batches of another size: equal to rounding
+    # (see test_lockstep_batch_equals_separate_runs).
+    np.testing.assert_allclose(loaded.achieved, full.achieved, rtol=1e-12)
+    np.testing.assert_array_equal(loaded.seed, [11, 12, 13])
     assert loaded.provenance["base_seed"] == 11
     with pytest.raises(ValueError, match="seed"):
         clone_library(targets, key=12, path=path, ga_params=kw)
