@@ -146,3 +146,48 @@ def test_bad_meshes_raise():
     with pytest.raises(ValueError, match="too coarse"):
         # inscribed radius 1: 3.3 cells across (the check's bound on r_in is within h√3/8)
         from_mesh(V, F, spacing=0.6)
+
+
+# ----------------------------------------------------------------------------- to_mesh (G4)
+
+def test_to_mesh_hits_the_requested_face_count():
+    from granjax.shape import sphere, to_mesh
+
+    t = sphere(1.0)
+    for target in (40, 150, 1000):  # §3.1: 30–60 (large scale) and 100–150 (small) elements
+        V, F = to_mesh(t, target)
+        validate_mesh(V, F)  # closed, consistently outward-wound
+        assert abs(len(F) - target) <= 0.15 * target  # face count moves in steps with h'
+        h2 = 2 * 4 * np.pi / len(F)  # h'² from faces ≈ 2 S / h'²
+        # vertices are zeros of Φ interpolated linearly along grid edges: |x| − r = O(h'²/r);
+        # measured 0.046 (44 faces) … 0.004 (2000); bound h'²/2
+        assert np.max(np.abs(np.linalg.norm(V, axis=1) - 1)) < h2 / 2
+
+
+def test_to_mesh_on_the_template_grid_and_offset_level():
+    from granjax.shape import sphere, to_mesh
+
+    t = sphere(1.0)
+    h = float(t.spacing[0])
+    V, F = to_mesh(t)
+    validate_mesh(V, F)
+    # linear zero along an edge of |x| − r: error ≤ h²/(8r) per edge (measured 1.1e-3); ×2 margin
+    assert np.max(np.abs(np.linalg.norm(V, axis=1) - 1)) < h * h / 4
+    V2, _ = to_mesh(t, level=0.2)
+    assert np.max(np.abs(np.linalg.norm(V2, axis=1) - 1.2)) < h * h / 4
+    with pytest.raises(ValueError, match="outside the range"):
+        to_mesh(t, level=5.0)
+
+
+def test_to_mesh_2d_polyline():
+    from granjax.shape import ellipse, ellipse_sdf, to_mesh
+
+    t = ellipse(2.0, 1.0)
+    V, E = to_mesh(t, 50)
+    assert V.shape == (50, 2)
+    np.testing.assert_array_equal(E[:, 1], np.roll(E[:, 0], -1))  # closed loop
+    h = float(t.spacing[0])
+    # contour of the bilinear Φ, resampled on its own chords: within h²κ_max/8 + chord sagitta
+    assert np.max(np.abs(ellipse_sdf(2.0, 1.0, V))) < h * h * 2 / 8 + 1e-3
+    x, y = V[:, 0], V[:, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0  # counter-clockwise
