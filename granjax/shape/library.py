@@ -45,6 +45,14 @@ __all__ = [
 ]
 
 
+def _node_count_2d(perimeter, h, n_nodes):
+    """Node count: n_nodes, or perimeter / (0.2π h) (a node every ≈ 0.63 h, as from_outline)."""
+    n = max(16, int(round(perimeter / (0.2 * np.pi * h)))) if n_nodes is None else int(n_nodes)
+    if n < 3:
+        raise ValueError(f"n_nodes must be >= 3, got {n}")
+    return n
+
+
 def _positive(name, v):
     v = float(v)
     if not np.isfinite(v) or v <= 0:
@@ -208,17 +216,14 @@ def ellipse(a: float, b: float, *, n_nodes: int | None = None, spacing: float | 
     a, b = max(a, b), min(a, b)
     area = np.pi * a * b
     J = np.diag([area * a * a / 4, area * b * b / 4])
-    h = spacing
-    probe = min(np.sqrt(a * b) / 10, b / 4) if spacing is None else spacing
-    n = max(16, int(round(4 * a * ellipe(1 - (b / a) ** 2) / (0.2 * np.pi * probe)))) \
-        if n_nodes is None else int(n_nodes)
-    t, L = _ellipse_arclength_params(a, b, n)
-    nodes = np.stack([a * np.cos(t), b * np.sin(t)], axis=1)
-    t_dense, _ = _ellipse_arclength_params(a, b, 512)
-    dense = np.stack([a * np.cos(t_dense), b * np.sin(t_dense)], axis=1)
+    h = min(np.sqrt(a * b) / 10, b / 4) if spacing is None else spacing  # template_2d's default
+    perimeter = 4 * a * ellipe(1 - (b / a) ** 2)
+    n = _node_count_2d(perimeter, h, n_nodes)
+    nodes = ellipse_outline(a, b, n)
+    dense = ellipse_outline(a, b, 512)
     return template_2d(lambda x: ellipse_sdf(a, b, x), area, np.zeros(2), J, dense, r_in=b,
-                       spacing=h, density=density, nodes_world=nodes,
-                       node_weight=np.full(n, L / n), radius=a)[0]
+                       spacing=spacing, density=density, nodes_world=nodes,
+                       node_weight=np.full(n, perimeter / n), radius=a)[0]
 
 
 # ============================================================================ line-and-arc outlines
@@ -385,7 +390,7 @@ def rounded_polygon(n_sides: int, size: float, corner_radius: float = 0.0, *,
     bnd = _rounded_convex_boundary(core, rho)
     area, c, J = bnd.moments()
     h = min(np.sqrt(area / np.pi) / 10, size / 4) if spacing is None else spacing
-    n = max(16, int(round(bnd.perimeter / (0.2 * np.pi * h)))) if n_nodes is None else int(n_nodes)
+    n = _node_count_2d(bnd.perimeter, h, n_nodes)
     return template_2d(lambda x: polygon_sdf(core, x) - rho, area, c, J,
                        bnd.sample(max(512, 8 * n_sides)), r_in=size, spacing=spacing,
                        density=density, nodes_world=bnd.sample(n),
@@ -415,7 +420,7 @@ def capsule(length: float, radius: float, *, n_nodes: int | None = None,
     area, c, J = bnd.moments()
     a, b = np.array([[-length / 2, 0.0]]), np.array([[length / 2, 0.0]])
     h = min(np.sqrt(area / np.pi) / 10, radius / 4) if spacing is None else spacing
-    n = max(16, int(round(bnd.perimeter / (0.2 * np.pi * h)))) if n_nodes is None else int(n_nodes)
+    n = _node_count_2d(bnd.perimeter, h, n_nodes)
     return template_2d(lambda x: segment_distance(x, a, b) - radius, area, c, J, bnd.sample(512),
                        r_in=radius, spacing=spacing, density=density, nodes_world=bnd.sample(n),
                        node_weight=np.full(n, bnd.perimeter / n), radius=length / 2 + radius)[0]
@@ -477,7 +482,7 @@ def three_disk_clump(radius: float, offset: float | None = None, *, n_nodes: int
     dense = bnd.sample(2048)
     r_in = shapely.maximum_inscribed_circle(shapely.Polygon(dense), tolerance=1e-4 * radius).length
     h = min(np.sqrt(area / np.pi) / 10, r_in / 4) if spacing is None else spacing
-    n = max(16, int(round(bnd.perimeter / (0.2 * np.pi * h)))) if n_nodes is None else int(n_nodes)
+    n = _node_count_2d(bnd.perimeter, h, n_nodes)
     return template_2d(sdf, area, c, J, dense, r_in=r_in, spacing=spacing, density=density,
                        nodes_world=bnd.sample(n), node_weight=np.full(n, bnd.perimeter / n),
                        radius=offset + radius)[0]
@@ -522,7 +527,7 @@ def superellipse(a: float, b: float, exponent: float = 4.0, *, n_nodes: int | No
     J = np.diag([4 * a**3 * b * _dirichlet2(p, 2, 0), 4 * a * b**3 * _dirichlet2(p, 0, 2)])
     h_probe = min(np.sqrt(area / np.pi) / 10, min(a, b) / 4) if spacing is None else spacing
     perimeter = np.sum(np.linalg.norm(np.roll(poly, -1, 0) - poly, axis=1))
-    n = max(16, int(round(perimeter / (0.2 * np.pi * h_probe)))) if n_nodes is None else int(n_nodes)
+    n = _node_count_2d(perimeter, h_probe, n_nodes)
     nodes, weights = resample_closed(poly, n)
     return template_2d(lambda x: polygon_sdf(poly, x), area, np.zeros(2), J, poly,
                        r_in=min(a, b), spacing=spacing, density=density, nodes_world=nodes,
@@ -668,6 +673,8 @@ def rounded_box(half_extents, corner_radius: float = 0.0, *, n_nodes: int | None
     h = min(r_eq / 10, half[2] / 4) if spacing is None else float(spacing)
     area_guess = 8 * (half[0] * half[1] + half[1] * half[2] + half[0] * half[2])
     n = default_n_nodes(area_guess, h) if n_nodes is None else int(n_nodes)
+    if n < 8:
+        raise ValueError(f"n_nodes must be >= 8, got {n}")
     nodes, w, _ = _box_surface_nodes(half, rho, n)
     corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).T.reshape(-1, 3) * half
     return template_3d(sdf, vol, np.zeros(3), np.diag(m2), np.vstack([corners, nodes]), nodes, w,

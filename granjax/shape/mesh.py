@@ -295,7 +295,7 @@ class _MeshDistance:
         upper = cKDTree(V).query(P)[0]
         cen = V[F].mean(axis=1)
         area = float(np.sum(face_areas(V, F)))
-        fcell = np.sqrt(8 * area / M)  # ~8 faces per cluster, ~27 points per block:
+        fcell = np.sqrt(4 * area / M)  # ~4 faces per cluster, ~8 points per block:
         flab = np.unique(np.floor((cen - cen.min(0)) / fcell).astype(np.int64), axis=0,
                          return_inverse=True)[1].ravel()
         order = np.argsort(flab, kind="stable")
@@ -305,8 +305,8 @@ class _MeshDistance:
         r_k = np.array([np.sqrt(np.max(np.sum((V[F[g]].reshape(-1, 3) - c) ** 2, axis=1)))
                         for g, c in zip(groups, c_k)])
         ext = np.ptp(P, axis=0)
-        # measured best of {8,16,32}×{27,64,256} (15 % of pairs kept for an ellipsoid grid)
-        bcell = max(np.prod(np.maximum(ext, 1e-12 * ext.max())) / (N / 27), 1e-300) ** (1 / 3)
+        # fastest of {4, 8, 16, 32} × {8, 27, 64, 256} measured on ellipsoid and voxel-ball meshes
+        bcell = max(np.prod(np.maximum(ext, 1e-12 * ext.max())) / (N / 8), 1e-300) ** (1 / 3)
         blab = np.unique(np.floor((P - P.min(0)) / bcell).astype(np.int64), axis=0,
                          return_inverse=True)[1].ravel()
         border = np.argsort(blab, kind="stable")

@@ -282,8 +282,7 @@ def from_outline(points, *, spacing: float | None = None, n_nodes: int | None = 
       ValueError: open, self-intersecting, degenerate or too-short outline, or
         a grid too coarse for the grain.
     """
-    polygon = spline_outline(points) if spline else None
-    polygon = as_polygon(points if polygon is None else polygon)
+    polygon = as_polygon(spline_outline(points) if spline else points)
     area, c, J = polygon_moments(polygon)
     shp = shapely.Polygon(polygon)
     r_in = shapely.maximum_inscribed_circle(shp, tolerance=1e-4 * np.sqrt(area)).length

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from granjax.shape import (ellipse, ellipse_outline, from_image, from_labels, polygon_moments,
-                           rounded_polygon, three_disk_clump, to_image)
+from granjax.shape import (aspect_ratio, convexity, ellipse, ellipse_outline, from_image,
+                           from_labels, outline_of, polygon_moments, rounded_polygon,
+                           three_disk_clump, to_image)
 from granjax.shape.mesh import quaternion_to_rotation
 
 
@@ -47,6 +48,12 @@ def test_round_trip_template_image_template_keeps_area(make):
     assert abs(float(g.volume[0]) - float(t.volume[0])) < 0.05 * perimeter * px
     # the body frames agree: same principal-axis orientation (major axis on x)
     assert float(g.radius[0]) == pytest.approx(float(t.radius[0]), abs=px)
+    # shape descriptors survive (measured |ΔC| ≤ 1.1e-3, |ΔA| ≤ 5.6e-4 at 62 px; bounds ×2).
+    # Roundness does not (0.50 → 0.26 for the ellipse): the pixel-scale wiggles of the contour
+    # create false corners at the descriptor's default smoothing — see the report.
+    a_t, a_g = outline_of(t), outline_of(g)
+    assert abs(float(convexity(a_g)) - float(convexity(a_t))) < 2.2e-3
+    assert abs(float(aspect_ratio(a_g)) - float(aspect_ratio(a_t))) < 1.2e-3
 
 
 def test_from_image_bad_input():

@@ -248,6 +248,8 @@ def test_superquadric_closed_form_and_mesh():
     (lambda: superellipse(1.0, 1.0, 0.5), "exponent"),
     (lambda: rounded_box([1.0, 1.0], 0.1), "half_extents"),
     (lambda: ellipse(1.0, 1.0, spacing=0.6), "too coarse"),
+    (lambda: ellipse(2.0, 1.0, n_nodes=2), "n_nodes"),
+    (lambda: rounded_box([1.0, 1.0, 1.0], n_nodes=3), "n_nodes"),
     (lambda: ellipsoid(1.0, 1.0, 0.3, spacing=0.2), "too coarse"),
 ])
 def test_bad_shape_arguments_raise(call, match):
