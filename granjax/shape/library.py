@@ -31,10 +31,10 @@ import numpy as np
 import shapely
 from scipy.special import ellipe, ellipeinc, ellipkinc, gammaln
 
-from granjax.shape.mesh import face_areas, icosphere, mesh_moments, _MeshDistance, surface_nodes
+from granjax.shape.mesh import _MeshDistance, face_areas, icosphere, surface_nodes
 from granjax.shape.mesh import default_n_nodes, template_3d, validate_mesh
-from granjax.shape.outline import (as_polygon, polygon_moments, polygon_sdf, resample_closed,
-                                   segment_distance, template_2d)
+from granjax.shape.outline import (polygon_moments, polygon_sdf, resample_closed, segment_distance,
+                                   template_2d)
 from granjax.shape.templates import DEFAULT_DENSITY, GrainTemplates, disk, fibonacci_sphere, sphere
 
 __all__ = [
@@ -573,7 +573,9 @@ def ellipsoid(a: float, b: float, c: float, *, n_nodes: int | None = None,
     nodes = u * ax
     w = np.prod(ax) * np.linalg.norm(u / ax, axis=1)
     w *= S / w.sum()
-    return template_3d(lambda x: ellipsoid_sdf(A, B, C, x), vol, np.zeros(3), J, nodes, nodes, w,
+    extremes = np.vstack([np.diag(ax), -np.diag(ax)])
+    return template_3d(lambda x: ellipsoid_sdf(A, B, C, x), vol, np.zeros(3), J,
+                       np.vstack([nodes, extremes]), nodes, w,
                        spacing=h, density=density, radius=A, r_in=C)[0]
 
 

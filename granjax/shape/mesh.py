@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from granjax.shape.outline import grid_axes
-from granjax.shape.templates import DEFAULT_DENSITY, GrainTemplates, grid_around, make_template
+from granjax.shape.templates import DEFAULT_DENSITY, grid_around, make_template
 
 _PAIR_CHUNK = 1_500_000  # point–triangle pairs per chunk (~12 temporaries of 8 B: ~150 MB)
 

@@ -5,7 +5,7 @@ import pytest
 import shapely
 
 from granjax.shape import (capsule, disk, ellipse, ellipse_outline, ellipse_sdf, ellipsoid,
-                           ellipsoid_sdf, from_implicit, from_outline, icosphere, mesh_moments,
+                           ellipsoid_sdf, from_outline, icosphere, mesh_moments,
                            outline_of, polygon_moments, rounded_box, rounded_polygon,
                            rounded_polygon_outline, sphere, superellipse, superquadric,
                            three_disk_clump, three_disk_clump_outline)
