@@ -280,7 +280,9 @@ def from_outline(points, *, spacing: float | None = None, n_nodes: int | None = 
       perimeter / n; with ``return_pose`` the tuple (template, centroid, angle).
     Raises:
       ValueError: open, self-intersecting, degenerate or too-short outline, or
-        a grid too coarse for the grain.
+        a grid too coarse for the grain. "Open" is a heuristic: a closing gap
+        (last → first point) longer than `OPEN_GAP_RATIO` median edges; repeat
+        the first point at the end to declare such a long closing edge intended.
     """
     polygon = as_polygon(spline_outline(points) if spline else points)
     area, c, J = polygon_moments(polygon)
