@@ -230,6 +230,12 @@ class _MeshDistance:
         self.no = np.einsum("ij,ij->i", n, a)
         self.corner = [a, b, c]
         self.corner_sq = [np.einsum("ij,ij->i", x, x) for x in self.corner]
+        # structure-of-arrays copies for the flat pair kernel
+        soa = lambda x: tuple(np.ascontiguousarray(x[:, d]) for d in range(3))
+        self.soa_corner = [soa(x) for x in self.corner]
+        self.soa_n = soa(n)
+        self.soa_e = [soa(x) for x in self.e]
+        self.soa_m = [soa(x) for x in self.m]
         # pseudo-normals: edges (sum of the two face normals), vertices (angle-weighted)
         directed = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
         und = np.sort(directed, axis=1)
@@ -277,14 +283,38 @@ class _MeshDistance:
             best_d2[s:s + step] = d2[np.arange(j.size), j]
         return best_d2, best_f
 
+    def _pair_d2(self, q, f):
+        """[T] exact squared distance from points q [T, 3] to faces f [T] (flat pairs).
+
+        Component-wise 1D arithmetic (structure of arrays): much faster in numpy
+        than [T, 3] einsums, and differences only, so no cancellation.
+        """
+        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+        nx, ny, nz = (c[f] for c in self.soa_n)
+        inside = np.ones(len(f), dtype=bool)
+        d2 = np.full(len(f), np.inf)
+        for k in range(3):
+            cx, cy, cz = (c[f] for c in self.soa_corner[k])
+            ux, uy, uz = qx - cx, qy - cy, qz - cz
+            if k == 0:
+                dp = ux * nx + uy * ny + uz * nz
+            mx, my, mz = (c[f] for c in self.soa_m[k])
+            inside &= ux * mx + uy * my + uz * mz >= 0
+            ex, ey, ez = (c[f] for c in self.soa_e[k])
+            t = np.clip((ux * ex + uy * ey + uz * ez) / self.ee[k][f], 0.0, 1.0)
+            wx, wy, wz = ux - t * ex, uy - t * ey, uz - t * ez
+            d2 = np.minimum(d2, wx * wx + wy * wy + wz * wz)
+        return np.where(inside, dp * dp, d2)
+
     def nearest_face(self, P):
         """[N] index of the nearest triangle to each point.
 
-        Points are grouped in spatial blocks and faces in spatial clusters; a
-        cluster is skipped for a block when its lower bound |c_b − c_k| − r_b − r_k
-        exceeds the block's upper bound (largest distance of its points to their
-        nearest mesh vertex, which lies on the surface), so the result is the
-        same as the full search.
+        Faces are grouped in small spatial clusters (centre c_k, radius r_k). For
+        each point p, a cluster can hold the nearest face only if its lower bound
+        |p − c_k| − r_k is at most U(p), the distance to the nearest mesh vertex
+        (a point of the surface); only those (point, face) pairs are measured, as
+        flat arrays. The result is the same as the full search (checked against
+        brute force in the tests) at ~2 % of its pairs for a typical grain grid.
         """
         from scipy.spatial import cKDTree
 
@@ -295,28 +325,36 @@ class _MeshDistance:
         upper = cKDTree(V).query(P)[0]
         cen = V[F].mean(axis=1)
         area = float(np.sum(face_areas(V, F)))
-        fcell = np.sqrt(4 * area / M)  # ~4 faces per cluster, ~8 points per block:
+        fcell = np.sqrt(8 * area / M)  # ~8 faces per cluster (4, 8, 16 measured: 8 fastest)
         flab = np.unique(np.floor((cen - cen.min(0)) / fcell).astype(np.int64), axis=0,
                          return_inverse=True)[1].ravel()
         order = np.argsort(flab, kind="stable")
-        splits = np.flatnonzero(np.diff(flab[order])) + 1
-        groups = np.split(order, splits)
-        c_k = np.stack([cen[g].mean(0) for g in groups])
-        r_k = np.array([np.sqrt(np.max(np.sum((V[F[g]].reshape(-1, 3) - c) ** 2, axis=1)))
-                        for g, c in zip(groups, c_k)])
-        ext = np.ptp(P, axis=0)
-        # fastest of {4, 8, 16, 32} × {8, 27, 64, 256} measured on ellipsoid and voxel-ball meshes
-        bcell = max(np.prod(np.maximum(ext, 1e-12 * ext.max())) / (N / 8), 1e-300) ** (1 / 3)
-        blab = np.unique(np.floor((P - P.min(0)) / bcell).astype(np.int64), axis=0,
-                         return_inverse=True)[1].ravel()
-        border = np.argsort(blab, kind="stable")
+        size = np.bincount(flab)
+        gstart = np.concatenate([[0], np.cumsum(size)[:-1]])
+        c_k = np.stack([np.bincount(flab, weights=cen[:, d]) for d in range(3)], 1) / size[:, None]
+        corner_r = np.max(np.linalg.norm(V[F] - c_k[flab][:, None, :], axis=2), axis=1)
+        r_k = np.zeros(size.size)
+        np.maximum.at(r_k, flab, corner_r)
+        slack = 1e-12 * np.ptp(V, axis=0).max()  # round-off in the bound
         out = np.empty(N, dtype=np.int64)
-        for b in np.split(border, np.flatnonzero(np.diff(blab[border])) + 1):
-            c_b = P[b].mean(0)
-            r_b = np.sqrt(np.max(np.sum((P[b] - c_b) ** 2, axis=1)))
-            keep = np.linalg.norm(c_k - c_b, axis=1) - r_b - r_k <= upper[b].max()
-            fidx = np.concatenate([groups[k] for k in np.flatnonzero(keep)])
-            out[b] = self._bulk(P[b], fidx)[1]
+        step = 512  # points per chunk: bounds the flat pair arrays to ~512 × M
+        for s in range(0, N, step):
+            p = P[s:s + step]
+            # |p − c_k|² by components (no [n, 3] @ [3, K] matmul: BLAS threads thrash
+            # on a loaded 2-core machine, and differences avoid cancellation)
+            d2c = sum((p[:, d:d + 1] - c_k[None, :, d]) ** 2 for d in range(3))
+            pi, ki = np.nonzero(np.sqrt(d2c) - r_k <= upper[s:s + step, None] + slack)
+            cnt = size[ki]
+            first_pair = np.cumsum(cnt) - cnt
+            local = np.arange(cnt.sum()) - np.repeat(first_pair, cnt)
+            fidx = order[np.repeat(gstart[ki], cnt) + local]
+            pidx = np.repeat(pi, cnt)  # ascending: np.nonzero is row-major
+            d2 = self._pair_d2(p[pidx], fidx)
+            seg = np.flatnonzero(np.concatenate([[True], pidx[1:] != pidx[:-1]]))
+            seg_min = np.repeat(np.minimum.reduceat(d2, seg), np.diff(np.append(seg, len(d2))))
+            at_min = np.flatnonzero(d2 == seg_min)
+            head = at_min[np.concatenate([[True], pidx[at_min][1:] != pidx[at_min][:-1]])]
+            out[s + pidx[head]] = fidx[head]
         return out
 
     def __call__(self, P):
