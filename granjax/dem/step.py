@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from granjax.dem import laws
-from granjax.dem.contact import Contacts, narrow_phase, wall_phase
+from granjax.dem.contact import Contacts, PairGeometry, narrow_phase, wall_phase
 from granjax.dem.integrate import (cross, drift_rotation, kick_rotation, omega_cross,
                                    world_angular_velocity)
 from granjax.dem.state import Params, State
@@ -70,8 +70,16 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     law = dict(k_ratio=params.k_s / params.k_n, e_n=params.e_n, e_t=params.e_t, dt=params.dt,
                increment=increment)
 
-    # grain–grain
-    g = narrow_phase(state, contacts, templates, params)
+    # grain–grain (statically skipped for a single grain: no pairs can exist)
+    if n > 1:
+        g = narrow_phase(state, contacts, templates, params)
+    else:
+        npair = pairs.shape[0]
+        z = jnp.zeros((npair,), state.x.dtype)
+        zt = jnp.zeros((npair,) + (() if d == 2 else (3,)), state.x.dtype)
+        zd = jnp.zeros((npair, d), state.x.dtype)
+        g = PairGeometry(f_el=zd, k_eff=z, delta=z, point=zd, torque_i=zt, torque_j=zt,
+                         energy=z, n_nodes=jnp.zeros((), jnp.int32))
     vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
     vj = state.v[jc] + omega_cross(w_world[jc], g.point - state.x[jc])
     inv_sum = inv_m[ic] + inv_m[jc]

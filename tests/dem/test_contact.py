@@ -1,0 +1,146 @@
+"""Static contact geometry: node-law convergence, level-set overlap of true disks/spheres,
+action–reaction, history carry-over."""
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+from scipy.integrate import quad
+
+from granjax import dem
+from granjax.dem import walls
+from granjax.dem.contact import carry_history
+from granjax.shape import disk, sphere, stack
+from granjax.shape.library import ellipse, ellipsoid
+
+R = 0.01
+_forces = jax.jit(dem.contact_forces)
+
+
+def _evaluate(state, tmpl, params, skin=R):
+    bp = dem.BroadPhase(tmpl, skin=skin, verbose=False)
+    c = bp.build(state, params)
+    return _forces(state, c, tmpl, params), c
+
+
+def test_node_law_converges_to_continuum_disk_on_wall():
+    # Disk pressed δ = 0.02 R into a plane: F = 2 k R [R sin θ0 − (R − δ) θ0].
+    # The node sum is a composite quadrature of a traction that vanishes linearly at
+    # the edge of the wetted arc (a kink), so the error decays as h² = O(n⁻²).
+    k, delta = 1e9, 0.02 * R
+    th = np.arccos(1 - delta / R)
+    exact = 2 * k * R * (R * np.sin(th) - (R - delta) * th)
+    ns = np.array([100, 250, 630, 1600])
+    err = []
+    p = dem.make_params(2, dt=1e-7, k_n=k, gravity=[0, 0], walls=walls.plane([0, 0], [0, 1]))
+    for n in ns:
+        tmpl = disk(R, n_nodes=int(n))
+        # Rotate by an irrational fraction of the node spacing so no node sits at the bottom.
+        s = dem.init_state([[0, R - delta]], tmpl, orientation=[0.3183 * 2 * np.pi / n])
+        cf, _ = _evaluate(s, tmpl, p)
+        err.append(abs(float(cf.wall_normal[0, 0]) - exact) / exact)
+    err = np.array(err)
+    slope = np.polyfit(np.log(ns), np.log(err), 1)[0]
+    # Expected rate −2; the kink position relative to the nodes makes the error
+    # oscillate about the n⁻² envelope, so accept a fitted slope in [−2.6, −1.5].
+    assert -2.6 < slope < -1.5, (slope, err)
+    assert err[-1] < 1e-4
+
+
+def test_node_law_sphere_on_plane_matches_continuum():
+    # F = π k R δ² exactly for the linear traction; Fibonacci nodes are quasi-uniform,
+    # so the error falls with n but irregularly: check 2% at 4000 nodes, 0.5% at 16000.
+    k, delta = 1e9, 0.03 * R
+    exact = np.pi * k * R * delta**2
+    p = dem.make_params(3, dt=1e-7, k_n=k, gravity=[0, 0, 0],
+                        walls=walls.plane([0, 0, 0], [0, 0, 1]))
+    errs = []
+    for n in (4000, 16000):
+        tmpl = sphere(R, n_nodes=n)
+        s = dem.init_state([[0, 0, R - delta]], tmpl)
+        cf, _ = _evaluate(s, tmpl, p)
+        errs.append(abs(float(cf.wall_normal[0, 0]) - exact) / exact)
+    assert errs[0] < 0.02 and errs[1] < 0.005 and errs[1] < errs[0], errs
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_level_set_overlap_matches_true_spheres(d):
+    # Point law, two equal disks/spheres with the line of centres through node 0 of A
+    # (so the deepest node is on that line): overlap = 2R − |x_B − x_A| up to the
+    # (bi/tri)linear interpolation error of the exact SDF on a grid of h = R/40:
+    # |err| ≤ h²/(2R) ≈ 3e-4 R ≪ the 0.02 R overlap (1.5%).
+    tmpl = disk(R, n_nodes=64, spacing=R / 40) if d == 2 else sphere(R, n_nodes=400, spacing=R / 40)
+    u = np.asarray(tmpl.nodes[0, 0]) / R
+    overlap = 0.02 * R
+    x = np.stack([np.zeros(d), (2 * R - overlap) * u])
+    p = dem.make_params(d, dt=1e-7, k_n=1e5, gravity=np.zeros(d), law="point")
+    cf, _ = _evaluate(dem.init_state(x, tmpl), tmpl, p)
+    assert abs(float(cf.overlap[0]) - overlap) < (R / 40) ** 2 / (2 * R) + 1e-12
+    f = np.asarray(cf.force[0])
+    # Normal along the line of centres (pushing A away from B) to the interpolation accuracy.
+    cosang = -f @ u / np.linalg.norm(f)
+    assert cosang > 1 - 1e-4
+    assert abs(np.linalg.norm(f) - 1e5 * float(cf.overlap[0])) < 1e-9 * np.linalg.norm(f)
+
+
+def test_node_law_two_disks_matches_lens_integral():
+    # Two equal disks at distance D: each node of A at polar angle θ penetrates B by
+    # R − |x_A(θ) − x_B|; the pair force along the centre line is
+    # ∫ k pen (n_B · e) R dθ (both directions averaged = one direction by symmetry).
+    k = 1e9
+    D = 2 * R - 0.03 * R
+    tmpl = disk(R, n_nodes=2000, spacing=R / 40)
+
+    def integrand(th):
+        pa = R * np.array([np.cos(th), np.sin(th)])
+        r = pa - np.array([D, 0.0])
+        dist = np.linalg.norm(r)
+        return k * max(R - dist, 0.0) * (-r[0] / dist) * R
+
+    th0 = np.arccos(D / (2 * R))
+    exact = quad(integrand, -th0, th0, epsabs=0, epsrel=1e-12)[0]
+    p = dem.make_params(2, dt=1e-7, k_n=k, gravity=[0, 0])
+    cf, _ = _evaluate(dem.init_state([[0, 0], [D, 0]], tmpl, orientation=[0.1234, 0.777]), tmpl, p)
+    fx = -float(cf.force[0, 0])
+    # Node quadrature (≈ 60 wetted nodes, O(n⁻²)) and bilinear interpolation of the
+    # SDF at h = R/40 (≈ 3e-4 R on a 0.03 R overlap, partly cancelling) — 1%.
+    assert abs(fx - exact) / exact < 0.01
+    assert abs(float(cf.force[0, 1])) < 1e-3 * fx
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_action_reaction_exact(d, rng):
+    # Several overlapping, differently shaped and rotated grains: the pair force is
+    # applied +F / −F, so Σ forces = 0 and Σ (x × F + T) = 0 to round-off.
+    if d == 2:
+        tmpl = stack([disk(R), ellipse(1.6 * R, 0.8 * R)])
+        x = np.array([[0, 0], [1.9 * R, 0.3 * R], [0.4 * R, 1.8 * R]])
+        ori = rng.uniform(0, 2 * np.pi, 3)
+    else:
+        tmpl = stack([sphere(R), ellipsoid(1.5 * R, R, 0.7 * R)])
+        x = np.array([[0, 0, 0], [1.8 * R, 0.3 * R, 0.1 * R], [0.3 * R, 1.7 * R, 0.2 * R]])
+        q = rng.normal(size=(3, 4))
+        ori = q / np.linalg.norm(q, axis=1, keepdims=True)
+    s = dem.init_state(x, tmpl, orientation=ori, template=[0, 1, 1],
+                       v=rng.normal(size=(3, d)) * 0.1)
+    p = dem.make_params(d, dt=1e-7, k_n=1e9, mu=0.5, e_n=0.5, e_t=0.5, gravity=np.zeros(d))
+    bp = dem.BroadPhase(tmpl, skin=R, verbose=False)
+    c = bp.build(s, p)
+    s1 = jax.jit(dem.refresh_forces)(s, c, tmpl, p)
+    f = np.asarray(s1.force)
+    t = np.asarray(s1.torque)
+    scale = np.abs(f).max()
+    assert scale > 0  # there are contacts
+    assert np.abs(f.sum(0)).max() < 1e-12 * scale * 3
+    xs = np.asarray(s1.x)
+    tot = (xs[:, 0] * f[:, 1] - xs[:, 1] * f[:, 0] + t).sum() if d == 2 else (np.cross(xs, f) + t).sum(0)
+    assert np.abs(tot).max() < 1e-12 * scale * R * 10
+
+
+def test_history_carry_over_by_key():
+    n = 10
+    old = jnp.array([[0, 1], [0, 5], [2, 3], [4, 9], [n, n]], jnp.int32)
+    ft = jnp.arange(10.0).reshape(5, 2) + 1
+    new = jnp.array([[0, 5], [1, 2], [2, 3], [4, 9], [n, n], [n, n]], jnp.int32)
+    out = np.asarray(carry_history(new, old, ft, n))
+    np.testing.assert_array_equal(out, [[3, 4], [0, 0], [5, 6], [7, 8], [0, 0], [0, 0]])
