@@ -5,11 +5,13 @@ seen from outside (outward normals, positive signed volume). Everything the
 template stores is exact for that mesh:
 
 * Φ at every grid point is the exact signed distance to the mesh: the nearest
-  triangle by a vectorised point–triangle distance over all faces (numpy,
-  chunked to bound memory; the nearest candidate is then re-measured with
-  Ericson's closest-point routine), signed by the angle-weighted pseudo-normal
-  of the nearest feature (face, edge or vertex; Bærentzen & Aanæs 2005), which
-  is exact for closed, consistently oriented meshes.
+  triangle by a vectorised point–triangle distance (numpy) over the faces that
+  can be nearest — face clusters whose lower bound does not exceed the
+  distance to the nearest vertex, so the result equals the full search — then
+  re-measured with Ericson's closest-point routine and signed by the
+  angle-weighted pseudo-normal of the nearest feature (face, edge or vertex;
+  Bærentzen & Aanæs 2005), which is exact for closed, consistently oriented
+  meshes.
 * Volume, centroid and second-moment tensor from signed tetrahedra
   (origin, a, b, c): ∫ x xᵀ dV = V/20 (Σ vᵢvᵢᵀ + s sᵀ), s = a + b + c (Tonon 2004).
 * Body frame: centroid at the origin, principal axes by eigen-decomposition of
@@ -34,7 +36,6 @@ import numpy as np
 from granjax.shape.outline import grid_axes
 from granjax.shape.templates import DEFAULT_DENSITY, grid_around, make_template
 
-_PAIR_CHUNK = 1_500_000  # point–triangle pairs per chunk (~12 temporaries of 8 B: ~150 MB)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -220,16 +221,12 @@ class _MeshDistance:
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         self.face_normal = n
         edges = [(a, b), (b, c), (c, a)]
-        # per-edge data for the bulk pass: direction e, e·e, offset a·e
+        # per-edge data: direction e, e·e
         self.e = [q - p for p, q in edges]
         self.ee = [np.einsum("ij,ij->i", e, e) for e in self.e]
-        self.ae = [np.einsum("ij,ij->i", p, e) for (p, _), e in zip(edges, self.e)]
-        # inward edge normals in the face plane: inside iff m·x >= m·p for all three edges
+        # inward edge normals in the face plane: inside iff m·(x − p) >= 0 for all three edges
         self.m = [np.cross(n, e) for e in self.e]
-        self.mo = [np.einsum("ij,ij->i", m, p) for m, (p, _) in zip(self.m, edges)]
-        self.no = np.einsum("ij,ij->i", n, a)
         self.corner = [a, b, c]
-        self.corner_sq = [np.einsum("ij,ij->i", x, x) for x in self.corner]
         # structure-of-arrays copies for the flat pair kernel
         soa = lambda x: tuple(np.ascontiguousarray(x[:, d]) for d in range(3))
         self.soa_corner = [soa(x) for x in self.corner]
@@ -250,38 +247,6 @@ class _MeshDistance:
             cosang = np.einsum("ij,ij->i", u, w) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1))
             np.add.at(vn, F[:, k], np.arccos(np.clip(cosang, -1, 1))[:, None] * n)
         self.vertex_normal = vn
-
-    def _bulk(self, p, fidx):
-        """(min d², argmin face) over faces ``fidx`` for points p [n, 3] (float64 bulk pass)."""
-        M = fidx.size
-        W = np.concatenate([x[fidx] for x in self.e + self.m + self.corner]
-                           + [self.face_normal[fidx]], 0).T
-        csq = [x[fidx] for x in self.corner_sq]
-        ae = [x[fidx] for x in self.ae]
-        ee = [x[fidx] for x in self.ee]
-        mo = [x[fidx] for x in self.mo]
-        no = self.no[fidx]
-        best_d2 = np.empty(p.shape[0])
-        best_f = np.empty(p.shape[0], dtype=np.int64)
-        step = max(1, _PAIR_CHUNK // M)
-        for s in range(0, p.shape[0], step):
-            q = p[s:s + step]
-            qsq = np.sum(q * q, axis=1)[:, None]
-            proj = q @ W
-            inside = proj[:, 3 * M:4 * M] >= mo[0]
-            inside &= proj[:, 4 * M:5 * M] >= mo[1]
-            inside &= proj[:, 5 * M:6 * M] >= mo[2]
-            dp = proj[:, 9 * M:] - no
-            d2 = np.where(inside, dp * dp, np.inf)
-            for k in range(3):
-                pe = proj[:, k * M:(k + 1) * M] - ae[k]
-                t = np.clip(pe / ee[k], 0.0, 1.0)
-                dcorner = qsq - 2 * proj[:, (6 + k) * M:(7 + k) * M] + csq[k]  # |q − corner|²
-                d2 = np.minimum(d2, dcorner - t * (2 * pe - t * ee[k]))
-            j = np.argmin(d2, axis=1)
-            best_f[s:s + step] = fidx[j]
-            best_d2[s:s + step] = d2[np.arange(j.size), j]
-        return best_d2, best_f
 
     def _pair_d2(self, q, f):
         """[T] exact squared distance from points q [T, 3] to faces f [T] (flat pairs).
@@ -320,8 +285,6 @@ class _MeshDistance:
 
         F, V = self.F, self.V
         M, N = F.shape[0], P.shape[0]
-        if M <= 256 or N <= 512:
-            return self._bulk(P, np.arange(M))[1]
         upper = cKDTree(V).query(P)[0]
         cen = V[F].mean(axis=1)
         area = float(np.sum(face_areas(V, F)))
