@@ -46,6 +46,7 @@ __all__ = [
 #: Jobs known without importing their modules: name → "module:attribute".
 BUILTIN_JOBS: dict[str, str] = {
     "shapes": "granjax.io.shapes_job:SHAPES_JOB",
+    "packing": "granjax.packing.job:PACKING_JOB",
 }
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"

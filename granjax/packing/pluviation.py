@@ -1,0 +1,321 @@
+"""Pluviation: grains rain from a gas state into a box and settle under gravity (§5.2, SPEC P1).
+
+The 2D setup of §5.2 / Table 5.1, every number a parameter of `Pluviation`
+with the thesis value as default:
+
+* grains start on a non-overlapping grid with spacing 6 m, 15 per row, each
+  at a random orientation, with a random velocity of speed uniform in
+  [−20, 20] m/s in a random direction and no spin;
+* a box 108 m wide and 402 m high (900 grains of 10 shapes × 90, each of area
+  6 m²), gravity 9.81 m/s²;
+* density 2650 kg/m³, μ = 0.5, restitution 0.4 (normal) / 0.5 (shear);
+* run until at rest (`granjax.dem.run`, SPEC D6).
+
+**Stiffness (a documented deviation).** Table 5.1's k_n = 10¹¹ kg/s² is a
+bare spring per node in the thesis code. granjax's node law is a traction
+k_n·pen times the node's boundary length (force independent of node count),
+so k_n here is a stiffness per unit contact length, N/m² (per unit thickness).
+The default 10⁹ N/m² keeps overlaps below ~1 % of the grain radius under the
+weight of the packing (φ and Z change by less than their seed-to-seed spread
+when k_n is raised further; see docs/validation.md) and allows a time step
+~10× larger than the thesis stiffness would. ``dt`` defaults to
+``dt_fraction`` × `granjax.dem.critical_dt`.
+
+3D: `Pluviation` with ``dim=3`` deposits grains from a 3D grid into a box
+(width and depth ``box_width``), the counterpart of the YADE peer scenario.
+
+Checkpoint and resume (X3): the run is split into segments of
+``checkpoint_every`` steps; after each, ``on_checkpoint(PluviationCheckpoint)``
+receives the state, the contact list (with its tangential history and
+capacities) and the step count. `pluviate(..., resume=checkpoint)` continues
+from one and reaches exactly the same state as an uninterrupted run: both
+rebuild the contact list at every segment start with the same capacities.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from granjax import dem
+from granjax.dem.integrate import rotation_matrix
+from granjax.packing import measure
+
+
+@dataclasses.dataclass(frozen=True)
+class Pluviation:
+    """Parameters of a pluviation run (SI units; defaults: §5.2, Table 5.1)."""
+
+    dim: int = 2
+    spacing: float = 6.0
+    """gas-state grid spacing, m."""
+    per_row: int = 15
+    """grains per grid row (3D: per row and per column of a layer)."""
+    speed: float = 20.0
+    """initial speeds uniform in [−speed, speed] m/s in a uniformly random direction."""
+    box_width: float = 108.0
+    """inner box width, m (3D: width and depth)."""
+    box_height: float | None = 402.0
+    """inner box height, m; None: just above the top row of the gas state."""
+    bottom_gap: float = 1.0
+    """clearance between the floor and the lowest row of grain centroids, in grid spacings."""
+    gravity: float = 9.81
+    """m/s², along −y (2D) / −z (3D)."""
+    k_n: float = 1e9
+    """normal traction stiffness, N/m² in 2D (per unit thickness), N/m³ in 3D."""
+    k_s: float | None = None
+    """tangential stiffness (default k_n, Table 5.1 k_s = k_n)."""
+    mu: float = 0.5
+    mu_wall: float | None = None
+    e_n: float = 0.4
+    e_t: float = 0.5
+    local_damping: float = 0.0
+    """Cundall non-viscous damping (0: the thesis uses restitution damping only)."""
+    global_damping: float = 0.0
+    dt: float | None = None
+    """time step, s (default ``dt_fraction`` × critical)."""
+    dt_fraction: float = 0.5
+    max_steps: int = 200_000
+    chunk: int = 500
+    """steps per compiled chunk (rest and rebuild checks between chunks)."""
+    skin: float | None = None
+    """neighbour-list skin, m (default 0.5 × mean bounding radius)."""
+    checkpoint_every: int = 5_000
+    """steps per segment (a checkpoint after each)."""
+    ke_ratio: float = 1e-4
+    """rest: kinetic energy below ke_ratio · N · m̄ · g · R̄ (YADE peer criterion)."""
+    unbalanced: float = 0.01
+    """rest: unbalanced-force ratio below this (Tu & Andrade 2008)."""
+
+    def __post_init__(self):
+        rules = {
+            "dim": (self.dim in (2, 3), "2 or 3"),
+            "spacing": (self.spacing > 0, "> 0"),
+            "per_row": (self.per_row >= 1, ">= 1"),
+            "speed": (self.speed >= 0, ">= 0"),
+            "box_width": (self.box_width > 0, "> 0"),
+            "box_height": (self.box_height is None or self.box_height > 0, "> 0 or None"),
+            "bottom_gap": (self.bottom_gap > 0, "> 0"),
+            "gravity": (self.gravity >= 0, ">= 0"),
+            "dt_fraction": (0 < self.dt_fraction <= 1, "in (0, 1]"),
+            "max_steps": (self.max_steps >= 1, ">= 1"),
+            "chunk": (self.chunk >= 1, ">= 1"),
+            "checkpoint_every": (self.checkpoint_every >= 1, ">= 1"),
+            "ke_ratio": (self.ke_ratio > 0, "> 0"),
+            "unbalanced": (self.unbalanced > 0, "> 0"),
+        }
+        for name, (ok, allowed) in rules.items():
+            if not ok:
+                raise ValueError(f"Pluviation.{name} = {getattr(self, name)!r}: expected {allowed}")
+        if self.per_row * self.spacing > self.box_width:
+            raise ValueError(f"Pluviation: {self.per_row} grains per row at spacing {self.spacing} m "
+                             f"need {self.per_row * self.spacing} m > box_width {self.box_width} m")
+
+
+@struct.dataclass
+class PluviationCheckpoint:
+    """What a resumed pluviation needs (a pytree of arrays + static sizes)."""
+
+    state: dem.State
+    contacts: dem.Contacts
+    steps: jnp.ndarray
+    """[] int, steps done."""
+    capacity: int = struct.field(pytree_node=False, default=0)
+    node_capacity: int = struct.field(pytree_node=False, default=0)
+
+
+@dataclasses.dataclass
+class Packing:
+    """A settled packing and its measures."""
+
+    state: dem.State
+    contacts: dem.Contacts
+    templates: object
+    params: dem.Params
+    box: np.ndarray
+    """[2, d] inner walls (lower, upper corner), m."""
+    steps: int
+    reached_rest: bool
+    wall_time_s: float
+    compile_time_s: float
+    ke_history: np.ndarray
+    forces: dem.ContactForces
+
+    @property
+    def n_grains(self) -> int:
+        return int(self.state.x.shape[0])
+
+    def touching_pairs(self) -> np.ndarray:
+        """[K, 2] distinct grain pairs in contact (grain–grain)."""
+        f = self.forces
+        t = np.asarray(f.touching)
+        return np.asarray(f.pairs)[t]
+
+    def touching_wall(self) -> np.ndarray:
+        """[N] bool grains touching any wall."""
+        return np.asarray(self.forces.wall_touching).any(axis=1)
+
+    def world_nodes(self):
+        """([N, M, d] nodes in the world frame, [N, M] mask)."""
+        tpl = self.templates
+        ori = np.asarray(self.state.orientation)
+        if self.state.dim == 3:
+            ori = np.asarray(jax.vmap(rotation_matrix)(jnp.asarray(ori)))
+        return measure.world_nodes(tpl.nodes, tpl.node_mask, self.state.template, self.state.x, ori)
+
+    def measure(self, *, rve_diameter: float = 50.0, wall_margin: float = 0.0) -> dict:
+        """φ (set-Voronoi) and Z in the RVE (§5.2), plus counts. Grain–wall contacts don't count in Z."""
+        x = np.asarray(self.state.x)
+        active = np.asarray(self.state.active)
+        radius = np.asarray(self.templates.radius)[np.asarray(self.state.template)]
+        sel = measure.rve(x, active, diameter=rve_diameter, box=self.box, radius=radius,
+                          wall_margin=wall_margin, touching_wall=self.touching_wall())
+        nodes, mask = self.world_nodes()
+        areas = np.asarray(self.templates.volume)[np.asarray(self.state.template)]
+        pf = measure.packing_fraction(nodes, mask, areas, sel, centroids=x, box=self.box)
+        pairs = self.touching_pairs()
+        z = measure.coordination_number(pairs, self.n_grains, sel)
+        return {"phi": float(pf.phi), "Z": z, "n_rve": int(sel.sum()),
+                "n_phi": int(pf.n_counted), "n_phi_excluded": int(pf.n_excluded),
+                "rve_diameter": float(rve_diameter)}
+
+
+def gas_state(templates, counts, setup: Pluviation, *, seed: int):
+    """Initial gas state: positions [N, d], orientations, velocities, template indices, box [2, d].
+
+    Grains of the T templates (``counts[t]`` of each) are shuffled over the
+    cells of a grid with ``per_row`` columns (and ``per_row`` rows per layer in
+    3D), centred in the box, the lowest row ``bottom_gap`` spacings above the floor.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.ndim != 1 or counts.shape[0] != templates.n_templates or np.any(counts < 0):
+        raise ValueError(f"counts must be [{templates.n_templates}] non-negative grain counts per "
+                         f"template, got {counts.tolist()}")
+    n = int(counts.sum())
+    if n == 0:
+        raise ValueError("pluviate needs at least one grain (counts sum to 0)")
+    d = setup.dim
+    if templates.dim != d:
+        raise ValueError(f"Pluviation.dim = {d} but the templates are {templates.dim}-D")
+    r_max = float(np.max(np.asarray(templates.radius)[counts > 0]))
+    if 2 * r_max >= setup.spacing:
+        raise ValueError(f"grid spacing {setup.spacing} m must exceed the largest grain diameter "
+                         f"{2 * r_max:.3g} m (grains would overlap in the gas state)")
+    rng = np.random.default_rng(seed)
+    template = rng.permutation(np.repeat(np.arange(templates.n_templates), counts))
+    k = np.arange(n)
+    s = setup.spacing
+    per = setup.per_row
+    x0 = 0.5 * setup.box_width - 0.5 * (per - 1) * s
+    if d == 2:
+        x = np.stack([x0 + (k % per) * s, setup.bottom_gap * s + (k // per) * s], axis=1)
+        angle = rng.uniform(0, 2 * np.pi, n)
+        direction = rng.uniform(0, 2 * np.pi, n)
+        dirs = np.stack([np.cos(direction), np.sin(direction)], axis=1)
+        orientation = angle
+    else:
+        layer = per * per
+        x = np.stack([x0 + (k % per) * s, x0 + ((k // per) % per) * s,
+                      setup.bottom_gap * s + (k // layer) * s], axis=1)
+        q = rng.normal(size=(n, 4))
+        orientation = q / np.linalg.norm(q, axis=1, keepdims=True)
+        dirs = rng.normal(size=(n, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    speed = rng.uniform(-setup.speed, setup.speed, n)
+    v = speed[:, None] * dirs
+    top = float(x[:, -1].max()) + s
+    height = top if setup.box_height is None else float(setup.box_height)
+    if height < top - 0.5 * s + r_max:
+        raise ValueError(f"box_height {height} m is below the top of the gas state "
+                         f"({top - 0.5 * s + r_max:.4g} m for {n} grains at {per} per row)")
+    hi = np.full(d, setup.box_width)
+    hi[-1] = height
+    box = np.stack([np.zeros(d), hi])
+    return x, orientation, v, template, box
+
+
+def make_params(templates, setup: Pluviation, box) -> dem.Params:
+    """Engine parameters of a pluviation (box walls, gravity, Table 5.1 material)."""
+    g = np.zeros(setup.dim)
+    g[-1] = -setup.gravity
+    walls = dem.walls.box(box[0], box[1])
+    kw = dict(k_n=setup.k_n, k_s=setup.k_s, mu=setup.mu, mu_wall=setup.mu_wall, e_n=setup.e_n,
+              e_t=setup.e_t, global_damping=setup.global_damping,
+              local_damping=setup.local_damping, gravity=g, walls=walls)
+    dt = setup.dt
+    if dt is None:
+        probe = dem.make_params(setup.dim, dt=1.0, **kw)
+        dt = setup.dt_fraction * dem.critical_dt(templates, probe)
+    return dem.make_params(setup.dim, dt=dt, **kw)
+
+
+def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
+             resume: PluviationCheckpoint | None = None,
+             on_checkpoint: Callable[[PluviationCheckpoint], None] | None = None,
+             progress: Callable[[dict], None] | None = None, verbose: bool = False) -> Packing:
+    """Rain grains into a box and run to rest (§5.2); returns the settled `Packing`.
+
+    Args:
+      templates: `GrainTemplates` of the T shapes.
+      counts: [T] number of grains of each shape (e.g. 90 each for 10 shapes).
+      seed: seeds positions-to-shape assignment, orientations and velocities (P4).
+      setup: `Pluviation` parameters (default: Table 5.1).
+      resume: a checkpoint from an earlier call with the same arguments.
+      on_checkpoint: called after every ``checkpoint_every`` steps.
+      progress: called after every chunk with the engine's progress dict (+ "max_steps").
+    """
+    setup = Pluviation() if setup is None else setup
+    x, orientation, v, template, box = gas_state(templates, counts, setup, seed=seed)
+    params = make_params(templates, setup, box)
+    if resume is None:
+        state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
+        contacts, steps, capacity, node_capacity = None, 0, None, None
+    else:
+        state, contacts = resume.state, resume.contacts
+        steps = int(resume.steps)
+        capacity, node_capacity = resume.capacity, resume.node_capacity
+    r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
+    skin = 0.5 * r_mean if setup.skin is None else setup.skin
+    m = np.asarray(templates.mass)[np.asarray(state.template)]
+    ke_threshold = setup.ke_ratio * m.sum() * max(setup.gravity, 1e-12) * r_mean
+    t0 = time.perf_counter()
+    chunk_times: list[float] = []
+    ke_hist: list[float] = []
+    reached = False
+    while steps < setup.max_steps and not reached:
+        n = min(setup.checkpoint_every, setup.max_steps - steps)
+        last = [time.perf_counter()]
+
+        def report(info, _base=steps):
+            now = time.perf_counter()
+            chunk_times.append(now - last[0])
+            last[0] = now
+            if progress is not None:
+                progress({**info, "steps": _base + info["steps"], "max_steps": setup.max_steps})
+
+        state, contacts, info = dem.run(
+            state, templates, params, contacts=contacts, n_steps=n, until_rest=True,
+            chunk=setup.chunk, skin=skin, ke_threshold=ke_threshold,
+            unbalanced_threshold=setup.unbalanced, capacity=capacity,
+            node_capacity=node_capacity, progress=report, verbose=verbose)
+        steps += info.steps
+        ke_hist.extend(info.ke_history)
+        reached = info.reached_rest
+        capacity, node_capacity = int(contacts.capacity), int(contacts.node_capacity)
+        if on_checkpoint is not None:
+            on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
+                                               steps=jnp.asarray(steps), capacity=capacity,
+                                               node_capacity=node_capacity))
+    # Compile time is not separable inside the driver; estimate it as the first
+    # chunk's time minus the median chunk time (chunks run the same code).
+    compile_s = (chunk_times[0] - float(np.median(chunk_times[1:]))) if len(chunk_times) > 2 else float("nan")
+    forces = dem.contact_forces(state, contacts, templates, params)
+    return Packing(state=state, contacts=contacts, templates=templates, params=params, box=box,
+                   steps=steps, reached_rest=reached, wall_time_s=time.perf_counter() - t0,
+                   compile_time_s=compile_s, ke_history=np.asarray(ke_hist), forces=forces)

@@ -1,0 +1,99 @@
+"""Pluviation (§5.2, SPEC P1) and the packing job: gas state, resume, run folder."""
+
+import json
+
+import numpy as np
+import pytest
+
+import granjax.shape as gs
+from granjax.packing import Pluviation, gas_state, pluviate
+from granjax.packing.pluviation import PluviationCheckpoint
+
+
+def _templates():
+    return gs.stack([gs.disk(0.8, n_nodes=32), gs.ellipse(1.0, 0.6, n_nodes=32)])
+
+
+def test_gas_state_is_a_non_overlapping_grid_with_bounded_speeds():
+    tpl = _templates()
+    setup = Pluviation(box_height=None, box_width=30.0, per_row=5, spacing=3.0)
+    x, ori, v, template, box = gas_state(tpl, [7, 8], setup, seed=3)
+    assert x.shape == (15, 2)
+    # Exactly the requested number of grains per shape.
+    assert np.bincount(template).tolist() == [7, 8]
+    # Grid pitch = spacing > 2 × largest bounding radius, so no two grains overlap.
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(15) * 1e9
+    assert d.min() == pytest.approx(3.0)
+    assert 2 * float(np.max(tpl.radius)) < d.min()
+    # Speeds uniform in [-20, 20] m/s in a random direction (Table 5.1 default speed).
+    assert np.all(np.linalg.norm(v, axis=1) <= 20.0 + 1e-12)
+    # The grid is centred in the box and inside it.
+    assert np.all(x > box[0]) and np.all(x < box[1])
+    assert x[:, 0].mean() == pytest.approx(15.0)
+    # Same seed, same gas state; another seed, another one.
+    x2, ori2, v2, t2, _ = gas_state(tpl, [7, 8], setup, seed=3)
+    np.testing.assert_array_equal(v, v2)
+    np.testing.assert_array_equal(t2, template)
+    _, _, v3, _, _ = gas_state(tpl, [7, 8], setup, seed=4)
+    assert not np.allclose(v, v3)
+
+
+def test_bad_setups_are_clear_errors():
+    tpl = _templates()
+    with pytest.raises(ValueError, match="box_width"):
+        Pluviation(per_row=20, spacing=6.0, box_width=108.0)
+    with pytest.raises(ValueError, match="spacing"):
+        gas_state(tpl, [2, 2], Pluviation(spacing=1.5, per_row=4, box_width=10.0), seed=0)
+    with pytest.raises(ValueError, match="box_height"):
+        gas_state(tpl, [30, 30], Pluviation(box_height=10.0, per_row=5, spacing=3.0, box_width=20.0),
+                  seed=0)
+    with pytest.raises(ValueError, match="counts"):
+        gas_state(tpl, [3], Pluviation(), seed=0)
+
+
+def test_resume_from_checkpoint_equals_uninterrupted_run():
+    tpl = _templates()
+    setup = Pluviation(box_height=None, box_width=16.0, per_row=5, spacing=3.0, speed=5.0,
+                       max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8)
+    full = pluviate(tpl, [6, 6], seed=1, setup=setup)
+    saved: list[PluviationCheckpoint] = []
+    partial = Pluviation(**{**setup.__dict__, "max_steps": 600})
+    pluviate(tpl, [6, 6], seed=1, setup=partial, on_checkpoint=saved.append)
+    assert [int(c.steps) for c in saved] == [300, 600]
+    resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=saved[-1])
+    assert resumed.steps == full.steps == 900
+    # Same segments, same contact-list rebuilds, same capacities: bit-identical.
+    np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
+    np.testing.assert_array_equal(np.asarray(resumed.state.v), np.asarray(full.state.v))
+    np.testing.assert_array_equal(np.asarray(resumed.contacts.ft), np.asarray(full.contacts.ft))
+
+
+@pytest.mark.slow
+def test_small_packing_settles_and_measures(tmp_path):
+    from granjax.io import load_run, run_config
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(
+        "job: packing\nseeds: [0, 1]\n"
+        "shapes:\n"
+        "  - {kind: disk, params: {radius: 0.8, n_nodes: 32}, count: 12}\n"
+        "  - {kind: ellipse, params: {a: 1.0, b: 0.6, n_nodes: 32}, count: 12}\n"
+        "setup: {per_row: 6, spacing: 3.0, box_width: 12.0, box_height: null, speed: 2.0,\n"
+        "        k_n: 1.0e8, max_steps: 20000, checkpoint_every: 2000, chunk: 250}\n"
+        "measure: {rve_diameter: 8.0}\n")
+    run = run_config(cfg, out=tmp_path / "runs", progress=False)
+    res = load_run(run.path)
+    assert res.record["status"] == "complete"
+    for seed in ("0", "1"):
+        row = res.results["per_seed"][seed]
+        assert row["reached_rest"]
+        # A settled packing of convex grains: φ well above a gas and below the
+        # hexagonal-disk maximum π/(2√3) ≈ 0.907; Z between 2 and 6.
+        assert 0.6 < row["phi"] < 0.907
+        assert 2.0 < row["Z"] < 6.0
+    assert res.results["phi_std"] >= 0
+    for f in ("packing_seed0.npz", "templates.npz", "plots/packing_seed0.png",
+              "plots/force_chains_seed1.png", "vtk/grains_seed0.vtp", "checkpoints/seed1.npz"):
+        assert (run.path / f).exists(), f
+    arrays = np.load(run.path / "packing_seed0.npz")
+    assert arrays["x"].shape == (24, 2) and np.all(arrays["normal_force"] > 0)
