@@ -211,6 +211,14 @@ def _closest_on_triangle(p, a, b, c):
     return q, codes
 
 
+def _cell_labels(idx):
+    """Dense labels 0..K−1 [n] of integer cell coordinates idx [n, 3] (1D keys: fast unique)."""
+    idx = idx - idx.min(axis=0)
+    span = idx.max(axis=0) + 1
+    key = (idx[:, 0] * span[1] + idx[:, 1]) * span[2] + idx[:, 2]
+    return np.unique(key, return_inverse=True)[1].ravel()
+
+
 class _MeshDistance:
     """Signed distance to a closed mesh (exact: nearest triangle + pseudo-normal sign)."""
 
@@ -271,6 +279,24 @@ class _MeshDistance:
             d2 = np.minimum(d2, wx * wx + wy * wy + wz * wz)
         return np.where(inside, dp * dp, d2)
 
+    def _make_clusters(self):
+        """Face clusters (built once): KD-tree of vertices, face order, sizes, starts, centres, radii."""
+        from scipy.spatial import cKDTree
+
+        F, V = self.F, self.V
+        cen = V[F].mean(axis=1)
+        area = float(np.sum(face_areas(V, F)))
+        fcell = np.sqrt(8 * area / F.shape[0])  # ~8 faces per cluster (4, 8, 16 measured: 8 fastest)
+        flab = _cell_labels(np.floor((cen - cen.min(0)) / fcell).astype(np.int64))
+        order = np.argsort(flab, kind="stable")
+        size = np.bincount(flab)
+        gstart = np.concatenate([[0], np.cumsum(size)[:-1]])
+        c_k = np.stack([np.bincount(flab, weights=cen[:, d]) for d in range(3)], 1) / size[:, None]
+        corner_r = np.max(np.linalg.norm(V[F] - c_k[flab][:, None, :], axis=2), axis=1)
+        r_k = np.zeros(size.size)
+        np.maximum.at(r_k, flab, corner_r)
+        return cKDTree(V), order, size, gstart, c_k, r_k
+
     def nearest_face(self, P):
         """[N] index of the nearest triangle to each point.
 
@@ -281,24 +307,12 @@ class _MeshDistance:
         flat arrays. The result is the same as the full search (checked against
         brute force in the tests) at ~2 % of its pairs for a typical grain grid.
         """
-        from scipy.spatial import cKDTree
-
-        F, V = self.F, self.V
-        M, N = F.shape[0], P.shape[0]
-        upper = cKDTree(V).query(P)[0]
-        cen = V[F].mean(axis=1)
-        area = float(np.sum(face_areas(V, F)))
-        fcell = np.sqrt(8 * area / M)  # ~8 faces per cluster (4, 8, 16 measured: 8 fastest)
-        flab = np.unique(np.floor((cen - cen.min(0)) / fcell).astype(np.int64), axis=0,
-                         return_inverse=True)[1].ravel()
-        order = np.argsort(flab, kind="stable")
-        size = np.bincount(flab)
-        gstart = np.concatenate([[0], np.cumsum(size)[:-1]])
-        c_k = np.stack([np.bincount(flab, weights=cen[:, d]) for d in range(3)], 1) / size[:, None]
-        corner_r = np.max(np.linalg.norm(V[F] - c_k[flab][:, None, :], axis=2), axis=1)
-        r_k = np.zeros(size.size)
-        np.maximum.at(r_k, flab, corner_r)
-        slack = 1e-12 * np.ptp(V, axis=0).max()  # round-off in the bound
+        if not hasattr(self, "_clusters"):
+            self._clusters = self._make_clusters()
+        tree, order, size, gstart, c_k, r_k = self._clusters
+        N = P.shape[0]
+        upper = tree.query(P)[0]
+        slack = 1e-12 * np.ptp(self.V, axis=0).max()  # round-off in the bound
         out = np.empty(N, dtype=np.int64)
         step = 512  # points per chunk: bounds the flat pair arrays to ~512 × M
         for s in range(0, N, step):
@@ -396,9 +410,7 @@ def surface_nodes(vertices, faces, n_nodes: int):
     ext = np.ptp(V, axis=0).max()
 
     def cluster(cell):
-        idx = np.floor((V - lo) / cell).astype(np.int64)
-        _, lab = np.unique(idx, axis=0, return_inverse=True)
-        return lab.ravel()
+        return _cell_labels(np.floor((V - lo) / cell).astype(np.int64))
 
     a, b = np.log(ext / V.shape[0]), np.log(ext)  # cell sizes: ~all vertices .. 1 cluster
     best = None
@@ -464,7 +476,12 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
                 f"grid too coarse for the grain: spacing {h:.4g} leaves fewer than 4 cells "
                 f"across the inscribed diameter {2 * r_in:.4g}; use spacing <= {r_in / 2:.4g}")
         origin, phi = sample(h)
-    r_in_max = _inscribed_radius_bound(sdf_world, phi, origin, h, R, c) if r_in is None else r_in
+    if r_in is not None:
+        r_in_max = r_in
+    elif h <= -phi.min() / 2:  # a grid sample already proves r_in >= 2h: no refinement needed
+        r_in_max = -phi.min()
+    else:
+        r_in_max = _inscribed_radius_bound(sdf_world, phi, origin, h, R, c)
     if h > r_in_max / 2:
         raise ValueError(
             f"grid too coarse for the grain: spacing {h:.4g} leaves fewer than 4 cells across "
