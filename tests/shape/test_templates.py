@@ -18,7 +18,11 @@ def _eval_jit(phi, origin, h, x, grid_shape, smooth):
 
 
 def _eval(phi, origin, h, x, grid_shape, smooth):
-    return np.asarray(_eval_jit(phi, origin, h, jnp.asarray(x), grid_shape, smooth))
+    """Φ at points x [N, d]; points padded to a multiple of 4096 so shapes (and compilations)
+    repeat across templates."""
+    n = len(x)
+    xp = np.concatenate([x, np.zeros(((-n) % 4096, x.shape[1]))])
+    return np.asarray(_eval_jit(phi, origin, h, jnp.asarray(xp), grid_shape, smooth))[:n]
 
 
 def _check_stack(parts, smooth_modes, rng):
