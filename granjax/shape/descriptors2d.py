@@ -209,43 +209,51 @@ def aspect_ratio(outline) -> jax.Array:
 # ----------------------------------------------------------------------------- convex hull / convexity
 
 
-def _hull_area_kernel(p):
-    """Exact convex-hull area of a point set [n, 2] by a gift-wrapping chain.
+def _pseudo_angle(x, y):
+    """A monotone stand-in for the polar angle atan2(y, x) mod 2π, in [0, 4) (no transcendentals)."""
+    s = jnp.abs(x) + jnp.abs(y)
+    t = y / jnp.where(s > 0, s, 1.0)
+    a = jnp.where(x >= 0, t, 2.0 - t)
+    return jnp.where(a < 0, a + 4.0, a)
 
-    succ(i) for a hull vertex i is the point met first when the ray from p_i
-    turns counterclockwise from the outward direction p_i − c (c the vertex
-    mean, inside the hull, so that direction lies outside the cone of the
-    other points); collinear ties go to the farthest point. All n successors
-    are computed at once (O(n²), vectorised); the chain is then followed
-    from the lowest point for at most n steps, summing the shoelace terms.
+
+def _hull_area_kernel(p):
+    """Exact convex-hull area of a point set [n, 2], loop-free, O(n²).
+
+    1. Candidate supporting line at each point i: the direction u_i to the
+       point met first when a ray from p_i turns counterclockwise from the
+       outward direction p_i − c (c the vertex mean, inside the hull). For a
+       hull vertex that is its hull successor, so every other point lies on
+       or left of the line p_i + s u_i (the gift-wrapping step; a pseudo-angle
+       replaces atan2).
+    2. i is on the hull iff no point lies right of its candidate line (an
+       interior point has points on every side). The test allows 64 ulps of
+       the coordinates, so points on a hull edge (collinear) pass and points
+       within rounding of the boundary may: either changes the area by
+       rounding only.
+    3. The marked points, sorted by angle about c (distinct for boundary
+       points seen from an interior point), form the hull polygon; its
+       shoelace sum is the area. No sequential chain walk.
     """
-    n = p.shape[0]
     q = p - jnp.mean(p, axis=0)
     scale = jnp.max(jnp.abs(q))
-    v = q[None, :, :] - q[:, None, :]  # v[i, j] = q_j − q_i
-    dist2 = jnp.sum(v * v, axis=-1)
-    out = q  # outward direction at each (hull) vertex
-    ang = jnp.arctan2(_cross2(out[:, None, :], v), jnp.sum(out[:, None, :] * v, axis=-1))
-    ang = jnp.where(ang < 0, ang + 2 * jnp.pi, ang)
-    valid = dist2 > (scale * jnp.finfo(p.dtype).eps) ** 2
-    ang = jnp.where(valid, ang, jnp.inf)
-    tie = jnp.finfo(p.dtype).eps * 64  # angular resolution of atan2 on these magnitudes
-    first = ang <= jnp.min(ang, axis=1, keepdims=True) + tie
-    succ = jnp.argmax(jnp.where(first, dist2, -1.0), axis=1)
-    # Start at the extreme point in a fixed generic direction: a strict hull
-    # vertex (an axis direction could hit the middle of an axis-aligned edge,
-    # which the chain, skipping collinear points, would never revisit).
-    start = jnp.argmax(q @ jnp.array([0.8191520442889918, 0.5735764363510461], p.dtype))
-
-    def body(_, carry):
-        k, total, done = carry
-        nxt = succ[k]
-        total = total + jnp.where(done, 0.0, _cross2(q[k], q[nxt]))
-        done = done | (nxt == start)
-        return nxt, total, done
-
-    _, twice_area, _ = jax.lax.fori_loop(0, n, body, (start, jnp.zeros((), p.dtype), False))
-    return 0.5 * twice_area
+    eps = jnp.finfo(p.dtype).eps
+    vx = q[None, :, 0] - q[:, None, 0]  # v[i, j] = q_j − q_i
+    vy = q[None, :, 1] - q[:, None, 1]
+    ox, oy = q[:, 0:1], q[:, 1:2]  # outward direction at point i
+    far = jnp.abs(vx) + jnp.abs(vy) > 4 * eps * scale  # j is not (a duplicate of) i
+    ang = jnp.where(far, _pseudo_angle(ox * vx + oy * vy, ox * vy - oy * vx), jnp.inf)
+    j = jnp.argmin(ang, axis=1)
+    ux, uy = jnp.take_along_axis(vx, j[:, None], 1), jnp.take_along_axis(vy, j[:, None], 1)
+    side = ux * vy - uy * vx  # cross(u_i, v_ik) ≥ 0: k on or left of i's line
+    tol = 64 * eps * scale * (jnp.abs(ux) + jnp.abs(uy))
+    on_hull = jnp.all(side >= -tol, axis=1)
+    order = jnp.argsort(jnp.where(on_hull, _pseudo_angle(q[:, 0], q[:, 1]), jnp.inf))
+    h = q[order]
+    k = jnp.sum(on_hull)
+    idx = jnp.arange(q.shape[0])
+    nxt = jnp.where(idx + 1 < k, idx + 1, 0)
+    return 0.5 * jnp.sum(jnp.where(idx < k, _cross2(h, h[nxt]), 0.0))
 
 
 def convex_hull_area(outline) -> jax.Array:
@@ -398,9 +406,12 @@ def _shrinking_ball(x, normal, stride: int, n_near: int = 64):
     the ball to within their chord sag, (stride h)² / (8 r_max).
     """
     xs, ns = x[::stride], normal[::stride]
-    d = xs[:, None, :] - xs[None, :, :]
-    dn = jnp.einsum("ijk,ik->ij", d, ns)
-    d2 = jnp.sum(d * d, axis=-1)
+    # Component-wise (not einsum): XLA fuses the whole all-pairs stage into
+    # one loop instead of materialising d [m, m, 2] for a dot product.
+    dx = xs[:, None, 0] - xs[None, :, 0]
+    dy = xs[:, None, 1] - xs[None, :, 1]
+    dn = dx * ns[:, None, 0] + dy * ns[:, None, 1]
+    d2 = dx * dx + dy * dy
     ok = dn > 0
     radii = jnp.min(jnp.where(ok, d2 / (2.0 * jnp.where(ok, dn, 1.0)), jnp.inf), axis=1)
     k = jnp.argmax(radii)

@@ -209,6 +209,40 @@ def test_hull_area_matches_qhull_on_random_stars(rng):
     assert np.all(c < 1) and np.all(c > 0.5)
 
 
+def test_hull_area_matches_qhull_on_point_clouds(rng):
+    # Unordered point clouds of many sizes, scales and offsets (the hull
+    # kernel is a point-set algorithm; the outline order is not used).
+    for n in (3, 4, 7, 20, 125, 300):
+        scale = rng.uniform(0.01, 100.0, (30, 1, 1))
+        pts = rng.normal(size=(30, n, 2)) * scale + rng.normal(size=(30, 1, 2)) * 50
+        got = np.asarray(d2.convex_hull_area(pts))
+        want = np.array([ConvexHull(p).volume for p in pts])
+        # Both exact up to rounding: relative 1e-11 covers thin random
+        # triangles (n = 3), whose area is a difference of nearly equal products.
+        np.testing.assert_allclose(got, want, rtol=1e-11)
+
+
+def test_hull_area_with_collinear_and_duplicate_points(rng):
+    # Integer grids: many points on every hull edge (collinear) and repeated points.
+    pts = rng.integers(0, 6, size=(40, 60, 2)).astype(float)
+    got = np.asarray(d2.convex_hull_area(pts))
+    want = np.array([ConvexHull(p).volume for p in pts])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)  # areas are multiples of 1/2, ~10
+    rect = rectangle(1.0, 3.0, n_per_side=30)
+    for angle in (0.0, 0.3, np.pi / 4):
+        for p in (rotate(rect, angle) + 5.0, np.concatenate([rect, rect[::3]])):
+            assert float(d2.convex_hull_area(p)) == pytest.approx(3.0, rel=1e-13)
+
+
+def test_hull_area_float32(rng):
+    stars = np.stack([star(rng, 125) for _ in range(10)]).astype(np.float32)
+    got = np.asarray(d2.convex_hull_area(jnp.asarray(stars)))
+    assert got.dtype == np.float32
+    want = np.array([ConvexHull(p.astype(np.float64)).volume for p in stars])
+    # float32 shoelace over ~60 hull vertices of unit size: a few ulps (1.2e-7) each.
+    np.testing.assert_allclose(got, want, rtol=2e-6)
+
+
 # ----------------------------------------------------------------------------- aspect ratio
 
 
