@@ -43,7 +43,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-__all__ = ["VAE", "VAEConfig", "CPU_CONFIG", "THESIS_CONFIG", "decode", "decode_logits", "encode",
+__all__ = ["VAE", "VAEConfig", "CPU_CONFIG", "THESIS_CONFIG", "abstract_vae", "count_params", "decode",
+           "decode_logits", "encode", "layer_shapes",
            "kl_divergence", "loss_terms", "reconstruction_nll", "reparameterize", "vae_loss"]
 
 IMAGE_SIZE = 64
@@ -216,17 +217,23 @@ def vae_loss(model: VAE, images, *, key, beta: float = 1.0) -> jax.Array:
     return loss_terms(model, images, key=key, beta=beta)["loss"]
 
 
+def abstract_vae(config: VAEConfig = CPU_CONFIG) -> VAE:
+    """The `VAE` with shape-only parameters (`nnx.eval_shape`): for shapes and counts without computing."""
+    return nnx.eval_shape(lambda: VAE(config, rngs=nnx.Rngs(0)))
+
+
 def count_params(model: VAE) -> int:
-    """Number of trainable parameters."""
+    """Number of trainable parameters (works on an `abstract_vae`)."""
     return int(sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
 
 
 def layer_shapes(model: VAE, batch: int = 1) -> dict[str, list[tuple[int, ...]]]:
-    """Per-layer output shapes (without running the model: `jax.eval_shape`)."""
+    """Per-layer output shapes [B, H, W, C] / [B, d], by `jax.eval_shape` (works on an `abstract_vae`)."""
+    graphdef, state = nnx.split(model)
     x = jax.ShapeDtypeStruct((batch, IMAGE_SIZE, IMAGE_SIZE), jnp.float32)
     z = jax.ShapeDtypeStruct((batch, model.config.latent_dim), jnp.float32)
-    enc = jax.eval_shape(lambda a: model.encoder.features(a), x)
-    mu = jax.eval_shape(lambda a: model.encoder(a), x)
-    dec = jax.eval_shape(lambda a: model.decoder.features(a), z)
+    enc = jax.eval_shape(lambda st, a: nnx.merge(graphdef, st).encoder.features(a), state, x)
+    mu = jax.eval_shape(lambda st, a: nnx.merge(graphdef, st).encoder(a), state, x)
+    dec = jax.eval_shape(lambda st, a: nnx.merge(graphdef, st).decoder.features(a), state, z)
     return {"encoder": [tuple(s.shape) for s in enc] + [tuple(m.shape) for m in mu],
             "decoder": [tuple(s.shape) for s in dec]}
