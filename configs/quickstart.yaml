@@ -6,7 +6,7 @@ job: packing
 seeds: [0]
 shapes:
   - {kind: ellipse, params: {a: 1.784, b: 1.070, n_nodes: 64}, count: 50, name: "ellipse A=0.6"}
-  - {kind: rounded_polygon, params: {n_sides: 5, size: 1.29, corner_radius: 0.35, n_nodes: 64}, count: 50, name: "rounded pentagon"}
+  - {kind: rounded_polygon, params: {n_sides: 5, size: 1.2916, corner_radius: 0.35, n_nodes: 64}, count: 50, name: "rounded pentagon"}
   - {kind: capsule, params: {length: 2.08, radius: 0.87, n_nodes: 64}, count: 50, name: capsule}
   - {kind: three_disk_clump, params: {radius: 0.88, n_nodes: 64}, count: 50, name: "three-disk clump"}
 setup:
@@ -16,4 +16,4 @@ setup:
   max_steps: 40000
   checkpoint_every: 4000
 measure:
-  rve_diameter: 30.0
+  rve_diameter: 20.0

@@ -80,9 +80,24 @@ def register_job(name: str, *, schema: type, check: Callable[[Any, str], None] |
     return deco
 
 
+def _import(module: str):
+    """Import a job module; ``experiments.*`` modules are found in the current
+    directory or in the checkout granjax was installed from (editable install),
+    since the experiments folder is not part of the installed package."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as err:
+        if not module.startswith("experiments") or err.name not in (module, "experiments"):
+            raise
+        for root in (Path.cwd(), Path(__file__).resolve().parents[2]):
+            if (root / "experiments").is_dir() and str(root) not in sys.path:
+                sys.path.insert(0, str(root))
+        return importlib.import_module(module)
+
+
 def _resolve(target: str) -> JobSpec:
     module, _, attr = target.partition(":")
-    obj = getattr(importlib.import_module(module), attr)
+    obj = getattr(_import(module), attr)
     spec = obj if isinstance(obj, JobSpec) else getattr(obj, "job_spec", None)
     if not isinstance(spec, JobSpec):
         raise TypeError(f"{target} is neither a JobSpec nor a function decorated with register_job")

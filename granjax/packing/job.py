@@ -213,7 +213,9 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
     run.save_arrays("templates", **{f: np.asarray(getattr(tpl, f)) for f in (
         "phi", "origin", "spacing", "grid_shape", "nodes", "node_weight", "node_mask", "volume",
         "mass", "inertia", "radius", "density")})
+    run.update_record(seeds=list(cfg.seeds))
     per_seed = dict(run.results().get("per_seed", {}))
+    studies = {}
     like = None
     compile_s, run_s = [], []
     for k, seed in enumerate(cfg.seeds):
@@ -239,9 +241,19 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
                "dt": float(pk.params.dt), "n_grains": pk.n_grains}
         compile_s.append(pk.compile_time_s)
         run_s.append(pk.wall_time_s)
+        study = _rve_study(pk)
+        row["rve_study"] = {"diameters": study.diameters, "deviation": study.deviation,
+                            "z": study.z, "n_grains": study.n_grains}
+        studies[seed] = study
         _write_outputs(run, cfg, pk, seed, names)
         per_seed[str(seed)] = row
         run.write_results({"per_seed": per_seed})
+    if cfg.plots and studies:
+        from granjax.viz import plot_rve_study
+
+        run.plots_dir.mkdir(parents=True, exist_ok=True)
+        plot_rve_study(run.plots_dir / "rve_study.png", list(studies.values()),
+                       title="RVE size study (§5.5): |Z̄_i − Z| vs D")
     phis = np.array([per_seed[str(s)]["phi"] for s in cfg.seeds])
     zs = np.array([per_seed[str(s)]["Z"] for s in cfg.seeds])
     if compile_s:
@@ -255,6 +267,24 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
         "shapes": [{"name": n, "count": c, "area": float(a)}
                    for n, c, a in zip(names, counts, np.asarray(tpl.volume))],
     }
+
+
+def _rve_study(pk):
+    """Z in circles of diameter 1, 2, … m about the mean centroid (§5.5, SPEC P3)."""
+    from granjax.packing import measure
+
+    x = np.asarray(pk.state.x)
+    return measure.rve_study(x, pk.touching_pairs(), active=np.asarray(pk.state.active), box=pk.box,
+                             radius=np.asarray(pk.templates.radius)[np.asarray(pk.state.template)],
+                             touching_wall=pk.touching_wall())
+
+
+def _view_box(pk, x) -> np.ndarray:
+    """The box cropped a little above the packing's top, for pictures."""
+    box = np.array(pk.box, dtype=float)
+    top = float(x[:, -1].max() + 2 * np.max(np.asarray(pk.templates.radius)))
+    box[1, -1] = min(box[1, -1], top)
+    return box
 
 
 def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
@@ -278,11 +308,12 @@ def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
 
         center = x[np.asarray(pk.state.active)].mean(axis=0)
         run.plots_dir.mkdir(parents=True, exist_ok=True)
+        view = _view_box(pk, x)
         plot_packing(run.plots_dir / f"packing_seed{seed}.png", nodes, mask,
-                     color_index=np.asarray(pk.state.template), labels=names, box=pk.box,
+                     color_index=np.asarray(pk.state.template), labels=names, box=view,
                      rve=(center, cfg.measure.rve_diameter), title=f"seed {seed}")
         plot_force_chains(run.plots_dir / f"force_chains_seed{seed}.png", x, pairs[touching],
-                          np.asarray(f.normal)[touching], outlines=nodes, mask=mask, box=pk.box,
+                          np.asarray(f.normal)[touching], outlines=nodes, mask=mask, box=view,
                           title=f"force chains, seed {seed}")
     if cfg.vtk:
         from granjax.io.vtk import write_contacts, write_grains

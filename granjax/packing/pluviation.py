@@ -275,7 +275,13 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     params = make_params(templates, setup, box)
     if resume is None:
         state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
-        contacts, steps, capacity, node_capacity = None, 0, None, None
+        contacts, steps = None, 0
+        # A settled packing has ~Z/2 + skin neighbours per grain (2D: ≤ 3 pairs,
+        # 3D: ≤ 7) and ~10–15 culled-in nodes per pair (24 leaves room); starting there avoids the
+        # growth-and-recompile steps of the engine's loud overflow recovery.
+        n = int(np.sum(counts))
+        capacity = (3 if setup.dim == 2 else 8) * n + 16
+        node_capacity = 24 * capacity
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
@@ -284,6 +290,11 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     skin = 0.5 * r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
     ke_threshold = setup.ke_ratio * m.sum() * max(setup.gravity, 1e-12) * r_mean
+    # One broad phase for all segments (its jitted helpers compile once). It
+    # only proposes candidates; the contact list each segment starts from is a
+    # function of (state, previous list, capacities), as after a resume.
+    broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
+                                 node_capacity=node_capacity, verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
     ke_hist: list[float] = []
@@ -301,9 +312,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
 
         state, contacts, info = dem.run(
             state, templates, params, contacts=contacts, n_steps=n, until_rest=True,
-            chunk=setup.chunk, skin=skin, ke_threshold=ke_threshold,
-            unbalanced_threshold=setup.unbalanced, capacity=capacity,
-            node_capacity=node_capacity, progress=report, verbose=verbose)
+            chunk=setup.chunk, ke_threshold=ke_threshold, broad_phase=broad_phase,
+            unbalanced_threshold=setup.unbalanced, progress=report, verbose=verbose)
         steps += info.steps
         ke_hist.extend(info.ke_history)
         reached = info.reached_rest

@@ -1,0 +1,97 @@
+"""Frictionless-ellipse validation (§5.5, fig 5.8; SPEC P5): φ and Z against aspect ratio.
+
+Run: ``granjax run configs/ellipse_validation.yaml`` (reduced, CPU) or
+``configs/ellipse_validation_thesis.yaml`` (thesis size: 900 identical ellipses
+per packing, A = 1.0 … 0.2, 5 seeds). For each aspect ratio A the job packs
+identical frictionless ellipses of the same area by pluviation (§5.2) and
+measures φ (set-Voronoi) and Z in the RVE. Expected (thesis §5.5): φ
+oscillates about 0.88 for A from 1 to 0.5 and decreases below 0.5;
+frictionless disks pack almost hexagonally with φ slightly below 0.9.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from granjax.io.config import param
+from granjax.io.jobs import JobSpec
+from granjax.packing.job import SetupConfig
+
+
+@dataclass(frozen=True)
+class EllipseValidationConfig:
+    aspect_ratios: tuple[float, ...] = param((1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2), gt=0, le=1,
+                                             help="ellipse aspect ratios b/a")
+    area: float = param(6.0, gt=0, unit="m^2", help="grain area (Table 5.1)")
+    n_grains: int = param(900, ge=2)
+    n_nodes: int = param(64, ge=8, help="surface nodes per grain")
+    seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0)
+    setup: SetupConfig = param(default_factory=lambda: SetupConfig(mu=0.0))
+    rve_diameter: float = param(50.0, gt=0, unit="m")
+
+
+def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str, Any]:
+    import granjax.shape as gs
+    from granjax.packing import Pluviation, pluviate
+
+    if cfg.setup.mu != 0.0:
+        progress(0, 1, f"note: mu = {cfg.setup.mu} (the thesis validation is frictionless)")
+    rows = dict(run.results().get("rows", {}))
+    setup = Pluviation(dim=2, **dataclasses.asdict(cfg.setup))
+    total = len(cfg.aspect_ratios) * len(cfg.seeds)
+    done = 0
+    for A in cfg.aspect_ratios:
+        a = float(np.sqrt(cfg.area / (np.pi * A)))
+        tpl = gs.ellipse(a, A * a, n_nodes=cfg.n_nodes)
+        for seed in cfg.seeds:
+            key = f"{A:.3f}/{seed}"
+            done += 1
+            if key in rows:
+                continue
+            pk = pluviate(tpl, [cfg.n_grains], seed=seed, setup=setup,
+                          progress=lambda i, _d=done, _A=A, _s=seed: progress(
+                              _d - 1, total, f"A={_A} seed {_s}: step {i['steps']}, KE {i['ke']:.3g}"))
+            m = pk.measure(rve_diameter=cfg.rve_diameter)
+            rows[key] = {**m, "A": A, "seed": seed, "steps": pk.steps,
+                         "reached_rest": pk.reached_rest, "wall_s": pk.wall_time_s}
+            run.write_results({"rows": rows})
+            progress(done, total, f"A={A} seed {seed}: φ={m['phi']:.3f}, Z={m['Z']:.2f}")
+    table = []
+    for A in cfg.aspect_ratios:
+        sel = [rows[f"{A:.3f}/{s}"] for s in cfg.seeds]
+        phi = np.array([r["phi"] for r in sel])
+        z = np.array([r["Z"] for r in sel])
+        table.append({"A": A, "phi_mean": float(phi.mean()), "Z_mean": float(z.mean()),
+                      "phi_std": float(phi.std(ddof=1)) if len(phi) > 1 else 0.0,
+                      "Z_std": float(z.std(ddof=1)) if len(z) > 1 else 0.0,
+                      "all_at_rest": all(r["reached_rest"] for r in sel)})
+    _plot(run, table)
+    return {"rows": rows, "table": table}
+
+
+def _plot(run, table) -> None:
+    from matplotlib.figure import Figure
+
+    A = np.array([t["A"] for t in table])
+    fig = Figure(figsize=(7, 3.2))
+    for k, (name, label) in enumerate((("phi", "packing fraction φ"), ("Z", "coordination number Z"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        ax.errorbar(A, [t[f"{name}_mean"] for t in table], yerr=[t[f"{name}_std"] for t in table],
+                    marker="o", capsize=3, label="granjax")
+        if name == "phi":
+            ax.axhline(0.88, color="grey", ls="--", lw=1, label="thesis: ≈ 0.88 for A ≥ 0.5")
+        ax.set_xlabel("aspect ratio A")
+        ax.set_ylabel(label)
+        ax.invert_xaxis()
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    run.savefig(fig, "phi_z_vs_aspect_ratio")
+
+
+JOB = JobSpec(name="experiments.ellipse_validation:JOB", func=ellipse_validation,
+              schema=EllipseValidationConfig,
+              doc="φ and Z of frictionless ellipses vs aspect ratio (§5.5, fig 5.8)")
