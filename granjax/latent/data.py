@@ -127,14 +127,46 @@ def random_outlines(n: int, *, seed: int, n_points: int = 256, max_mode: int = 8
     return out
 
 
-def images_from_outlines(outlines, *, size: int = 64, pad: int = 2) -> np.ndarray:
-    """[K, size, size] float32 SPEC G5 images of [K, n, 2] outlines (`granjax.shape.to_image`)."""
+def images_from_outlines(outlines, *, size: int = 64, pad: int = 2, exact: bool = False,
+                         supersample: int = 4) -> np.ndarray:
+    """[K, size, size] float32 SPEC G5 images of [K, n, 2] outlines.
+
+    ``exact=True`` renders with `granjax.shape.to_image` (exact pixel
+    coverage by polygon clipping, ≈ 0.2 s of CPU per image). The default is
+    the same frame and scale as `to_image` (centroid at the image centre,
+    major principal axis horizontal, largest centroid-relative coordinate at
+    (size − pad)/2 pixels) with the coverage of each pixel estimated from
+    ``supersample``² sub-pixel centres (matplotlib's point-in-polygon, ≈ 5 ms
+    per image): edge pixels differ from the exact coverage by at most about
+    1/supersample (tests compare both).
+    """
+    from matplotlib.path import Path as MplPath
+
     from granjax.shape import to_image
+    from granjax.shape.outline import as_polygon, polygon_moments, principal_frame_2d
 
     outlines = np.asarray(outlines, dtype=np.float64)
     if outlines.ndim != 3 or outlines.shape[-1] != 2:
         raise ValueError(f"outlines must be [K, n, 2], got shape {outlines.shape}")
-    return np.stack([to_image(o, size=size, pad=pad) for o in outlines]).astype(np.float32)
+    if int(supersample) != supersample or supersample < 1:
+        raise ValueError(f"supersample must be a positive integer, got {supersample}")
+    if exact:
+        return np.stack([to_image(o, size=size, pad=pad) for o in outlines]).astype(np.float32)
+    if int(size) != size or size < 8 or int(pad) != pad or not 0 <= pad < size - 4:
+        raise ValueError(f"need an integer size >= 8 and pad in [0, size - 4), got {size}, {pad}")
+    s = int(supersample)
+    sub = (np.arange(size * s) + 0.5) / s - size / 2  # sub-pixel centres, pixel units, x to the right
+    sx, sy = np.meshgrid(sub, -sub)  # row i from the top: y decreases
+    pts = np.stack([sx.ravel(), sy.ravel()], axis=1)
+    out = np.empty((len(outlines), size, size), dtype=np.float32)
+    for k, o in enumerate(outlines):
+        p = as_polygon(o)
+        _, c, J = polygon_moments(p)
+        body = (p - c) @ principal_frame_2d(J)
+        body = body / (2 * np.max(np.abs(body)) / (size - pad))
+        inside = MplPath(body).contains_points(pts).reshape(size, s, size, s)
+        out[k] = inside.mean(axis=(1, 3))
+    return out
 
 
 def _measure_rca(outlines: np.ndarray) -> np.ndarray:
