@@ -1,0 +1,20 @@
+# Held-out reconstruction quality vs latent size d (§5.1: d = 20 "the lowest value of d necessary
+# for successful reconstruction"), CPU-sized model on the vae_cpu data set.
+#   granjax run configs/vae_latent_dim.yaml
+job: vae_latent_dim
+seed: 0
+data:
+  n_fourier: 1200
+  n_ga: 0
+  holdout: 0.1
+model:
+  widths: [8, 16, 32, 64, 128]
+  hidden: 256
+  latent_dim: 20         # replaced by each entry of latent_dims
+optim:
+  epochs: 8
+  batch_size: 32
+  learning_rate: 0.002
+  checkpoint_every: 8
+latent_dims: [2, 4, 8, 20]
+n_rca: 48

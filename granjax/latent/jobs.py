@@ -1,0 +1,241 @@
+"""The ``vae_train`` and ``vae_latent_dim`` jobs of `granjax run` (SPEC V1–V5, X1–X3).
+
+``vae_train``: build (or load from cache) the image set, split off held-out
+grains, train the VAE with orbax checkpoints in the run folder (``granjax run
+--resume RUN`` continues), evaluate held-out reconstruction (loss terms of eq
+5.5, IoU, (R, C, A) error of the reconstructed grains), fit the latent PCA,
+picture the decoded grid over S of eq 5.6 (fig 5.1c) and report where in z_L
+decodes stop being physical.
+
+``vae_latent_dim``: the same training for several latent sizes d and the
+held-out reconstruction quality vs d (§5.1: "d = 20 is the lowest value of d
+necessary for successful reconstruction").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from granjax.io.config import param
+from granjax.io.jobs import JobSpec
+
+__all__ = ["DataConfig", "ModelConfig", "OptimConfig", "VAE_LATENT_DIM_JOB", "VAE_TRAIN_JOB",
+           "VaeLatentDimConfig", "VaeTrainConfig"]
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The grain image set (`granjax.latent.data.build_dataset`)."""
+
+    n_fourier: int = param(1200, ge=0, help="random smooth star-shaped outlines")
+    n_ga: int = param(0, ge=0, help="GA clone targets uniform over (R, C, A) (only successful clones are kept)")
+    ga_max_generations: int = param(80, ge=1, help="GA generation limit (thesis: 500)")
+    holdout: float = param(0.1, gt=0, lt=1, help="held-out fraction")
+    cache_dir: str = param("runs/.cache/latent", help="where generated image sets are cached")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """VAE sizes (Tables 5.2 / 5.3; thesis: widths 64…1024, hidden 2048, d = 20)."""
+
+    widths: tuple[int, ...] = param((16, 32, 64, 128, 256), ge=1, help="5 encoder conv widths")
+    hidden: int = param(512, ge=1, help="encoder linear layer width")
+    latent_dim: int = param(20, ge=1, help="latent size d")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam on eq 5.5."""
+
+    epochs: int = param(20, ge=1)
+    batch_size: int = param(64, ge=1)
+    learning_rate: float = param(1e-3, gt=0)
+    beta: float = param(1.0, ge=0, help="KL weight (1 = eq 5.5)")
+    checkpoint_every: int = param(5, ge=1, help="epochs between checkpoints")
+
+
+@dataclass(frozen=True)
+class VaeTrainConfig:
+    """Config of the ``vae_train`` job."""
+
+    seed: int = param(0, ge=0)
+    data: DataConfig = param(default_factory=DataConfig)
+    model: ModelConfig = param(default_factory=ModelConfig)
+    optim: OptimConfig = param(default_factory=OptimConfig)
+    pixel_size: float = param(0.045, gt=0, unit="m", help="pixel edge length of decoded grains (thesis 0.045)")
+    n_rca: int = param(64, ge=0, help="held-out grains whose (R, C, A) error is measured")
+    physicality_directions: int = param(32, ge=1, help="random z_L directions for the physicality report")
+    physicality_radii: tuple[float, ...] = param((0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0), ge=0,
+                                                 help="max-norm radii |z_L|∞ probed")
+
+
+@dataclass(frozen=True)
+class VaeLatentDimConfig:
+    """Config of the ``vae_latent_dim`` job."""
+
+    seed: int = param(0, ge=0)
+    data: DataConfig = param(default_factory=DataConfig)
+    model: ModelConfig = param(default_factory=ModelConfig)
+    optim: OptimConfig = param(default_factory=OptimConfig)
+    latent_dims: tuple[int, ...] = param((2, 4, 8, 20), ge=1, help="d values to train")
+    n_rca: int = param(48, ge=0)
+
+
+def _dataset(cfg, progress):
+    from granjax.latent.data import build_dataset, split
+
+    ds = build_dataset(n_fourier=cfg.data.n_fourier, n_ga=cfg.data.n_ga, seed=cfg.seed,
+                       cache_dir=cfg.data.cache_dir, ga_params={"max_generations": cfg.data.ga_max_generations},
+                       progress=progress)
+    train_idx, test_idx = split(len(ds), cfg.data.holdout, seed=cfg.seed)
+    return ds, train_idx, test_idx
+
+
+def _fit(cfg, model_cfg, images, held_out, ckpt_dir, progress):
+    from flax import nnx
+
+    from granjax.latent import LatentSpace, TrainConfig, VAE, VAEConfig, train
+
+    vcfg = VAEConfig(widths=tuple(model_cfg.widths), hidden=model_cfg.hidden, latent_dim=model_cfg.latent_dim)
+    tcfg = TrainConfig(epochs=cfg.optim.epochs, batch_size=cfg.optim.batch_size,
+                       learning_rate=cfg.optim.learning_rate, beta=cfg.optim.beta, seed=cfg.seed)
+    model = VAE(vcfg, rngs=nnx.Rngs(cfg.seed))
+    res = train(model, images, config=tcfg, eval_images=held_out[:256], checkpoint_dir=ckpt_dir,
+                checkpoint_every=cfg.optim.checkpoint_every,
+                pca_fn=lambda m: LatentSpace.fit_pca(m, images).pca(), progress=progress)
+    return model, res, tcfg
+
+
+def _quality(model, held_out, n_rca):
+    from granjax.latent import evaluate, grain_errors
+
+    ev = evaluate(model, held_out)
+    out = {"loss": ev.loss, "reconstruction": ev.reconstruction, "kl": ev.kl,
+           "iou_mean": float(np.mean(ev.iou)), "iou_median": float(np.median(ev.iou)),
+           "iou_p10": float(np.percentile(ev.iou, 10)), "n_held_out": int(len(held_out))}
+    if n_rca:
+        k = min(n_rca, len(held_out))
+        ge = grain_errors(held_out[:k], ev.reconstructions[:k])
+        err = ge["abs_error"]
+        out.update({f"rca_abs_error_{n}": float(np.nanmean(err[:, i])) for i, n in enumerate("RCA")})
+        out["rca_n"] = int(k)
+        out["rca_failed"] = int(np.isnan(err[:, 0]).sum())
+    return ev, out
+
+
+def grid_figure(images: np.ndarray, values: np.ndarray, *, axes=(2, 3), title: str = ""):
+    """A fig-5.1c style picture: decoded grains [n, n, 64, 64] on the grid of z_L axes ``axes``."""
+    from matplotlib.figure import Figure
+
+    n = images.shape[0]
+    fig = Figure(figsize=(0.9 * n + 1, 0.9 * n + 1))
+    for i in range(n):
+        for j in range(n):
+            ax = fig.add_subplot(n, n, (n - 1 - j) * n + i + 1)  # z_L axes[0] → right, axes[1] → up
+            ax.imshow(images[i, j] > 0.5, cmap="gray_r", interpolation="nearest")
+            ax.set_xticks([]); ax.set_yticks([])
+            if j == 0:
+                ax.set_xlabel(f"{values[i]:.1f}", fontsize=7)
+            if i == 0:
+                ax.set_ylabel(f"{values[j]:.1f}", fontsize=7)
+    fig.supxlabel(f"z_L,{axes[0] + 1}"); fig.supylabel(f"z_L,{axes[1] + 1}")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
+    """Train the grain VAE, evaluate it on held-out grains, map the latent space S."""
+    from granjax.latent import LatentSpace, physicality_report, restore
+    from granjax.io.results import device_info
+
+    t0 = time.perf_counter()
+    ds, tr, te = _dataset(cfg, progress)
+    run.add_timing("data_s", time.perf_counter() - t0)
+    images, held_out = ds.images[tr], ds.images[te]
+    model, res, _ = _fit(cfg, cfg.model, images, held_out, run.path / "vae_checkpoints", progress)
+    run.add_timing("train_compile_s", res.timing["compile_s"])
+    run.add_timing("train_run_s", res.timing["run_s"])
+    ck = restore(run.path / "vae_checkpoints")
+    space = LatentSpace.from_pca(model, ck.pca)
+    ev, quality = _quality(model, held_out, cfg.n_rca)
+    grid, values = space.subspace_grid()
+    decoded = np.asarray(space.decode(grid))
+    run.savefig(grid_figure(decoded, values, title="decoded grains over S (eq 5.6)"), "latent_grid_S")
+    wide, wvalues = space.subspace_grid(lo=-8.0, hi=8.0, spacing=1.6)
+    run.savefig(grid_figure(np.asarray(space.decode(wide)), wvalues, title="S out to ±8"), "latent_grid_S_wide")
+    from granjax.latent import check_physical
+
+    phys_grid = np.array([[check_physical(im).physical for im in row] for row in decoded])
+    report = physicality_report(space, radii=cfg.physicality_radii, n_directions=cfg.physicality_directions,
+                                seed=cfg.seed)
+    k = min(8, len(held_out))
+    run.save_arrays("vae_eval", held_out=held_out[:k], reconstructions=ev.reconstructions[:k],
+                    iou=ev.iou, grid=grid, grid_images=decoded, mu_train_pca_scale=space.scale)
+    run.savefig(_recon_figure(held_out[:k], ev.reconstructions[:k]), "reconstructions")
+    return {"n_images": len(ds), "sources": {s: int((ds.source == s).sum()) for s in np.unique(ds.source)},
+            "n_train": int(len(tr)), "n_held_out": int(len(te)), "model": dataclasses.asdict(cfg.model),
+            "history": res.history, "timing": res.timing, "held_out": quality,
+            "S_grid_physical_fraction": float(phys_grid.mean()), "physicality": report,
+            "pca_scale": space.scale.tolist(), "device": device_info().get("device_kind")}
+
+
+def _recon_figure(originals, recons):
+    from matplotlib.figure import Figure
+
+    k = len(originals)
+    fig = Figure(figsize=(1.2 * k, 2.6))
+    for i in range(k):
+        for r, (img, name) in enumerate(((originals[i], "input"), (recons[i], "decode(μ)"))):
+            ax = fig.add_subplot(2, k, r * k + i + 1)
+            ax.imshow(img, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+            ax.set_xticks([]); ax.set_yticks([])
+            if i == 0:
+                ax.set_ylabel(name, fontsize=8)
+    return fig
+
+
+def vae_latent_dim_job(cfg: VaeLatentDimConfig, run, progress) -> dict[str, Any]:
+    """Held-out reconstruction quality (IoU, (R, C, A) error) vs latent size d."""
+    ds, tr, te = _dataset(cfg, progress)
+    images, held_out = ds.images[tr], ds.images[te]
+    rows = []
+    for d in cfg.latent_dims:
+        mc = dataclasses.replace(cfg.model, latent_dim=int(d))
+        progress.stage(f"d = {d}")
+        model, res, _ = _fit(cfg, mc, images, held_out, run.path / f"vae_d{d}", progress)
+        _, q = _quality(model, held_out, cfg.n_rca)
+        rows.append({"d": int(d), **q, "train_loss": res.history[-1]["loss"], "train_run_s": res.timing["run_s"],
+                     "images_per_s": res.timing["images_per_s"]})
+        run.write_results({"rows": rows})
+    run.savefig(_dim_figure(rows), "quality_vs_d")
+    return {"rows": rows, "n_train": int(len(tr)), "n_held_out": int(len(te))}
+
+
+def _dim_figure(rows):
+    from matplotlib.figure import Figure
+
+    d = [r["d"] for r in rows]
+    fig = Figure(figsize=(7, 3))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(d, [r["iou_mean"] for r in rows], "o-", label="mean")
+    ax.plot(d, [r["iou_p10"] for r in rows], "s--", label="10th percentile")
+    ax.set_xscale("log", base=2); ax.set_xlabel("latent size d"); ax.set_ylabel("held-out IoU"); ax.legend()
+    ax = fig.add_subplot(1, 2, 2)
+    for n in "RCA":
+        if f"rca_abs_error_{n}" in rows[0]:
+            ax.plot(d, [r[f"rca_abs_error_{n}"] for r in rows], "o-", label=n)
+    ax.set_xscale("log", base=2); ax.set_xlabel("latent size d"); ax.set_ylabel("mean |error|"); ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+VAE_TRAIN_JOB = JobSpec(name="vae_train", func=vae_train_job, schema=VaeTrainConfig,
+                        doc="train the grain VAE (Tables 5.2/5.3), evaluate it, map latent space S")
+VAE_LATENT_DIM_JOB = JobSpec(name="vae_latent_dim", func=vae_latent_dim_job, schema=VaeLatentDimConfig,
+                             doc="held-out reconstruction quality of the grain VAE vs latent size d")

@@ -1,0 +1,38 @@
+"""The vae_train job end to end on a tiny config (data → train → checkpoints → evaluation → S grid)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from granjax.io.jobs import run_config
+from granjax.latent import restore
+
+
+@pytest.mark.slow
+def test_vae_train_job_writes_a_resumable_run(tmp_path):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(f"""
+job: vae_train
+seed: 0
+data: {{n_fourier: 40, n_ga: 0, holdout: 0.2, cache_dir: "{tmp_path / 'cache'}"}}
+model: {{widths: [2, 4, 4, 8, 8], hidden: 8, latent_dim: 3}}
+optim: {{epochs: 2, batch_size: 16, learning_rate: 0.01, checkpoint_every: 1}}
+n_rca: 4
+physicality_directions: 2
+physicality_radii: [0.0, 8.0]
+""")
+    run = run_config(cfg, out=tmp_path / "runs", progress=False)
+    res = json.loads((run.path / "results.json").read_text())
+    assert res["n_train"] == 32 and res["n_held_out"] == 8  # 20 % of 40 held out
+    assert [h["epoch"] for h in res["history"]] == [1, 2]
+    assert 0 <= res["held_out"]["iou_mean"] <= 1
+    assert (run.path / "plots" / "latent_grid_S.png").is_file()
+    ck = restore(run.path / "vae_checkpoints")
+    assert ck.epoch == 2 and ck.pca["components"].shape == (3, 3)
+    # the stored PCA whitens the training latents: its scales are the stds reported
+    np.testing.assert_allclose(ck.pca["scale"], res["pca_scale"], rtol=1e-12)
+    # resuming a finished run trains no more epochs and reproduces the same history
+    again = run_config(None, resume=run.path, progress=False)
+    res2 = json.loads((again.path / "results.json").read_text())
+    assert [h["loss"] for h in res2["history"]] == [h["loss"] for h in res["history"]]
