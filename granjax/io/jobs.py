@@ -47,6 +47,8 @@ __all__ = [
 BUILTIN_JOBS: dict[str, str] = {
     "shapes": "granjax.io.shapes_job:SHAPES_JOB",
     "packing": "granjax.packing.job:PACKING_JOB",
+    "vae_train": "granjax.latent.jobs:VAE_TRAIN_JOB",
+    "vae_latent_dim": "granjax.latent.jobs:VAE_LATENT_DIM_JOB",
 }
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"
