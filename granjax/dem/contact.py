@@ -265,7 +265,7 @@ class BroadPhase:
         cap = self.capacity
         if cap is None:
             _, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=1)
-            cap = max(int(math.ceil(1.25 * int(needed))) + 2, 1)
+            cap = max(int(math.ceil(1.25 * int(needed))) + 2, state.dim * n if n > 1 else 1)
             self.capacity = cap
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap)
         if int(needed) > cap:
