@@ -169,6 +169,15 @@ def _crossover(ind1, ind2, rng: random.Random, params: GAParams):
     return ind1, ind2
 
 
+def _copy(ind):
+    """Copy of an individual (points and fitness): what ``toolbox.clone``
+    (deepcopy) does for this representation, ~10x faster."""
+    new = creator.GranjaxGrain([p[:] for p in ind])
+    if ind.fitness.valid:
+        new.fitness.values = ind.fitness.values
+    return new
+
+
 def _pairwise_tournament(population, rng: random.Random):
     """Random pairs; the costlier of each pair is eliminated; winners are duplicated."""
     order = list(population)
@@ -179,26 +188,34 @@ def _pairwise_tournament(population, rng: random.Random):
     return [w for w in winners for _ in range(2)]
 
 
+#: Individuals per cost call: a batch is padded to the smallest of these
+#: that holds it, and a larger batch is cut into calls of the largest, so a
+#: whole sweep (whose batch shrinks as GAs finish) compiles at most
+#: len(_CALL_SIZES) shapes instead of one per batch size.
+_CALL_SIZES = (64, 256)
+
+
 def _evaluate(fn, populations, targets):
-    """Cost of several populations in one vectorised call.
+    """Cost of several populations in vectorised calls of a few fixed sizes.
 
     ``populations``: list of K lists of individuals (equal control-point
     count); ``targets``: [K, 3]. Sets each individual's fitness and returns
-    per-population (costs [P], terms) tuples. The stacked batch is padded to
-    a multiple of 64 individuals so that shrinking batches (finished GAs drop
-    out) reuse a handful of compiled shapes.
+    per-population (costs [P], terms) tuples. All calls are dispatched
+    before any result is read, so the host and the device overlap.
     """
     sizes = [len(p) for p in populations]
     polar = np.asarray([list(ind) for pop in populations for ind in pop], dtype=np.float64)
     tgt = np.repeat(np.asarray(targets, dtype=np.float64), sizes, axis=0)
-    total = polar.shape[0]
-    padded = -(-total // 64) * 64
-    if padded > total:
-        polar = np.concatenate([polar, np.repeat(polar[-1:], padded - total, axis=0)])
-        tgt = np.concatenate([tgt, np.repeat(tgt[-1:], padded - total, axis=0)])
-    costs, terms = fn(polar_to_xy(polar), tgt)
-    costs = np.asarray(costs)[:total]
-    terms = {k: np.asarray(v)[:total] for k, v in terms.items()}
+    xy = polar_to_xy(polar)
+    total = xy.shape[0]
+    calls = []
+    for o in range(0, total, _CALL_SIZES[-1]):
+        n = min(total - o, _CALL_SIZES[-1])
+        size = next(c for c in _CALL_SIZES if c >= n)
+        idx = np.minimum(np.arange(o, o + size), total - 1)  # pad with the last individual
+        calls.append((n, fn(xy[idx], tgt[idx])))
+    costs = np.concatenate([np.asarray(c)[:n] for n, (c, _) in calls])
+    terms = {k: np.concatenate([np.asarray(t[k])[:n] for n, (_, t) in calls]) for k in calls[0][1][1]}
     out, o = [], 0
     for pop, n in zip(populations, sizes):
         c = costs[o:o + n]
@@ -235,7 +252,7 @@ class _Run:
         """Offspring of the current population (selection, crossover, mutation)."""
         if self.generations < 0:
             return self.pop
-        offspring = [self.toolbox.clone(ind) for ind in _pairwise_tournament(self.pop, self.rng)]
+        offspring = [_copy(ind) for ind in _pairwise_tournament(self.pop, self.rng)]
         self.rng.shuffle(offspring)
         for a, b in zip(offspring[0::2], offspring[1::2]):
             if self.rng.random() < self.params.p_crossover:
@@ -250,7 +267,7 @@ class _Run:
         self.generations += 1
         k = int(np.argmin(costs))
         if self.best is None or costs[k] <= self.best.fitness.values[0]:
-            self.best = self.toolbox.clone(offspring[k])
+            self.best = _copy(offspring[k])
             self.best_terms = {name: v[k] for name, v in terms.items()}
         self.history.append(float(self.best.fitness.values[0]))
 

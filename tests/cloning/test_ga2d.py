@@ -162,7 +162,11 @@ def test_library_save_load_and_resume(tmp_path):
     # An "interrupted" run that finished only the first clone, then a resume.
     clone_library(targets[:1], key=11, path=path, ga_params=kw)
     resumed = clone_library(targets, key=11, path=path, ga_params=kw, batch_size=2)
-    np.testing.assert_array_equal(resumed.outlines, full.outlines)
+    # The GA's decisions (hence the control points) are the same bit for bit;
+    # the outlines are spline samples computed in cost calls of another batch
+    # size, equal to rounding (see test_lockstep_batch_equals_separate_runs).
+    np.testing.assert_array_equal(resumed.control_points, full.control_points)
+    np.testing.assert_allclose(resumed.outlines, full.outlines, rtol=1e-12, atol=1e-12)
     loaded = ShapeLibrary.load(path)
     # Descriptors are recomputed in batches of another size: equal to rounding
     # (see test_lockstep_batch_equals_separate_runs).
