@@ -25,24 +25,27 @@ are evaluated on those samples (the grain), not on the control polygon.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
 from granjax.shape import descriptors2d as d2
-
 
 def population_cost_fn(params):
     """A jitted ``f(control_xy [P, n, 2], target [P, 3] or [3]) -> (cost [P], terms)``.
 
     ``terms`` holds per-individual R, C, A, n_sharp, self_intersecting and
     bottleneck ([P] each) and the sampled outlines ([P, n_samples, 2]).
+    The function is cached on the parameters it depends on, so successive
+    batches of a library (and GAs with other operator settings) reuse one
+    compiled program per input shape instead of compiling again.
     """
-    n_samples = params.n_samples
-    ratio_min = params.corner_ratio_min
-    penalty = params.penalty
-    bn = params.bottleneck_distance
-    stride = params.geometry_stride
+    return _cost_fn(params.n_samples, float(params.corner_ratio_min), float(params.penalty),
+                    float(params.bottleneck_distance), params.geometry_stride)
 
+@functools.lru_cache(maxsize=16)
+def _cost_fn(n_samples, ratio_min, penalty, bn, stride):
     @jax.jit
     def f(xy, target):
         det = d2.roundness_details(xy, n_samples=n_samples)

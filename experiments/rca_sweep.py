@@ -1,0 +1,237 @@
+"""The (R, C, A) cloning sweep of §5.1 (SPEC C2): a shape library over a grid of targets, fig 5.3.
+
+Run: ``granjax run configs/rca_sweep.yaml`` (reduced, CPU) or
+``configs/rca_sweep_full.yaml`` (thesis size: R 0.2–1.0, C 0.7–1.0,
+A 0.2–1.0, step 0.1, 10 realisations = 3,240 clones). Every grid point
+(R, C, A) is cloned ``realisations`` times by the GA of §5.1
+(`granjax.cloning.clone_library`, batched lockstep GAs); clone k of the
+target list (grid points in R-, then C-, then A-major order, realisations
+innermost) uses seed ``seed + k``.
+
+Writes into the run folder:
+
+* ``library.npz`` — the `ShapeLibrary` (outlines, control points, target,
+  achieved, cost, generations, success, seed, wall time, provenance). It is
+  saved after every batch: ``granjax run --resume RUN_DIR`` continues where
+  an interrupted run stopped and ends with the same library.
+* ``sweep.npz`` — the grid axes ``R``, ``C``, ``A`` and ``success_rate``
+  [nR, nC, nA] (fraction of the realisations of a point that reached the
+  GA tolerance), ``example`` [nR, nC, nA] (library index of the example
+  grain of each point, −1 where none succeeded).
+* ``plots/rca_grid.png`` — the fig 5.3 layout: one panel per convexity,
+  A as rows and R as columns, one example grain per point (the successful
+  realisation with the lowest cost), empty where unreachable.
+* ``plots/success_rate.png`` — success rate maps, one panel per C.
+* results.json — counts, success rate per point, and per descriptor the
+  Wasserstein-1 distance and the two-sample Kolmogorov–Smirnov statistic
+  between the targets and the achieved values of the successful clones
+  (and of all clones), plus wall times.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from granjax.io.config import ConfigError, param
+from granjax.io.jobs import JobSpec
+
+__all__ = ["RCASweepConfig", "RCA_SWEEP_JOB", "grid_axis", "rca_sweep", "sweep_targets"]
+
+
+@dataclass(frozen=True)
+class RCASweepConfig:
+    """Config of the (R, C, A) sweep (defaults: the thesis sweep of §5.1)."""
+
+    R: tuple[float, float, float] = param((0.2, 1.0, 0.1), help="roundness grid (first, last, step)")
+    C: tuple[float, float, float] = param((0.7, 1.0, 0.1), help="convexity grid (first, last, step)")
+    A: tuple[float, float, float] = param((0.2, 1.0, 0.1), help="aspect-ratio grid (first, last, step)")
+    realisations: int = param(10, ge=1, help="clones per grid point")
+    seed: int = param(0, ge=0, help="seed of clone 0; clone k uses seed + k")
+    batch_size: int = param(64, ge=1, help="GAs advanced in lockstep (one cost call per generation)")
+    max_generations: int = param(500, ge=1, help="GA generation limit (§5.1: 500)")
+    population: int = param(50, ge=2, help="GA population (§5.1: 50)")
+    tolerance: float = param(0.0005, gt=0, help="GA cost tolerance (§5.1: 0.0005)")
+    ga: dict[str, float] = param(default_factory=dict,
+                                 help="further granjax.cloning.GAParams overrides")
+    figure_columns: int = param(0, ge=0, help="convexity panels per row in rca_grid.png (0: all in one row)")
+
+
+def grid_axis(spec, name: str = "axis") -> np.ndarray:
+    """Grid values first, first + step, …, last (inclusive), rounded to 1e-9.
+
+    ``spec``: (first, last, step). Each value must lie in (0, 1].
+    """
+    first, last, step = (float(v) for v in spec)
+    if not (step > 0 and last >= first):
+        raise ValueError(f"{name} = {tuple(spec)}: expected (first, last, step) with step > 0 "
+                         "and last >= first")
+    n = int(np.floor((last - first) / step + 1e-9)) + 1
+    values = np.round(first + step * np.arange(n), 9)
+    if not (values[0] > 0 and values[-1] <= 1):
+        raise ValueError(f"{name} = {tuple(spec)}: grid values must lie in (0, 1], got "
+                         f"{values[0]} … {values[-1]}")
+    return values
+
+
+def sweep_targets(cfg: RCASweepConfig):
+    """(axes (R, C, A), targets [K, 3], grid index [K, 3]) in the sweep's clone order."""
+    axes = tuple(grid_axis(getattr(cfg, n), n) for n in "RCA")
+    idx = np.array([(i, j, k) for i in range(len(axes[0])) for j in range(len(axes[1]))
+                    for k in range(len(axes[2])) for _ in range(cfg.realisations)], dtype=np.int64)
+    targets = np.stack([axes[d][idx[:, d]] for d in range(3)], axis=1)
+    return axes, targets, idx
+
+
+def _ga_params(cfg: RCASweepConfig) -> dict[str, Any]:
+    return {**dict(cfg.ga), "max_generations": cfg.max_generations, "population": cfg.population,
+            "tolerance": cfg.tolerance}
+
+
+def check(cfg: RCASweepConfig, source: str) -> None:
+    """Before any file is written: grid specs and GA parameters are valid."""
+    from granjax.cloning import GAParams
+
+    for n in "RCA":
+        try:
+            grid_axis(getattr(cfg, n), n)
+        except ValueError as err:
+            raise ConfigError(str(err), key=n, source=source) from None
+    try:
+        GAParams(**_ga_params(cfg))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"GA parameters rejected: {err}", key="ga", source=source) from None
+
+
+def distances(target: np.ndarray, achieved: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per descriptor: Wasserstein-1 distance and KS statistic between target and achieved values."""
+    from scipy import stats
+
+    out = {}
+    for d, name in enumerate("RCA"):
+        if len(target) == 0:
+            out[name] = {"wasserstein": float("nan"), "ks": float("nan"), "ks_pvalue": float("nan")}
+            continue
+        ks = stats.ks_2samp(target[:, d], achieved[:, d])
+        out[name] = {"wasserstein": float(stats.wasserstein_distance(target[:, d], achieved[:, d])),
+                     "ks": float(ks.statistic), "ks_pvalue": float(ks.pvalue),
+                     "max_abs_error": float(np.max(np.abs(target[:, d] - achieved[:, d])))}
+    return out
+
+
+def plot_grid(path, axes, lib, example, *, columns: int = 0, title: str | None = None):
+    """Fig 5.3 layout: one panel per C; A rows, R columns; one grain per point, empty if none."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    Rs, Cs, As = axes
+    nc = len(Cs)
+    cols = nc if columns in (0, None) else min(columns, nc)
+    rows = -(-nc // cols)
+    cell = 0.55
+    fig, panels = plt.subplots(rows, cols, squeeze=False,
+                               figsize=(cols * (len(Rs) * cell + 0.8), rows * (len(As) * cell + 0.9)))
+    for p, ax in enumerate(panels.ravel()):
+        if p >= nc:
+            ax.axis("off")
+            continue
+        ax.set_title(f"C = {Cs[p]:.2f}")
+        ax.set_xlim(-0.5, len(Rs) - 0.5)
+        ax.set_ylim(-0.5, len(As) - 0.5)
+        ax.set_aspect("equal")
+        ax.set_xticks(range(len(Rs)), [f"{r:.1f}" for r in Rs], fontsize="x-small")
+        ax.set_yticks(range(len(As)), [f"{a:.1f}" for a in As], fontsize="x-small")
+        ax.set_xlabel("R")
+        ax.set_ylabel("A")
+        for i in range(len(Rs)):
+            for k in range(len(As)):
+                ax.add_patch(plt.Rectangle((i - 0.5, k - 0.5), 1, 1, fill=False, lw=0.4, color="0.6"))
+                e = int(example[i, p, k])
+                if e < 0:
+                    continue
+                o = lib.outlines[e] - lib.outlines[e].mean(axis=0)
+                o = o / (2.2 * np.max(np.linalg.norm(o, axis=1)))
+                ax.fill(i + o[:, 0], k + o[:, 1], color="0.25", lw=0)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def plot_success(path, axes, rate):
+    """Success rate per grid point: one map per C (A rows, R columns)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from granjax.viz import plot_map
+
+    Rs, Cs, As = axes
+    fig, panels = plt.subplots(1, len(Cs), squeeze=False, figsize=(4.2 * len(Cs), 3.6))
+    for j, ax in enumerate(panels[0]):
+        plot_map(ax, rate[:, j, :].T, x=Rs, y=As, label="success rate", xlabel="R", ylabel="A",
+                 annotate=True, title=f"C = {Cs[j]:.2f}", cmap="viridis")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
+    """Clone the (R, C, A) grid of §5.1; library, success rates, fig 5.3 grid, distances."""
+    from granjax.cloning import clone_library
+
+    axes, targets, idx = sweep_targets(cfg)
+    path = run.path / "library.npz"
+    t0 = time.perf_counter()
+    state = {"n": 0, "ok": 0}
+
+    def report(done, total, res):
+        state["n"] += 1
+        state["ok"] += bool(res.success)
+        progress(done, total, f"{state['ok']}/{state['n']} succeeded (this session)")
+
+    lib = clone_library([tuple(t) for t in targets], key=cfg.seed, path=path, ga_params=_ga_params(cfg),
+                        batch_size=cfg.batch_size, progress=report)
+    run.add_timing("clone_s", time.perf_counter() - t0)
+    shape = tuple(len(a) for a in axes)
+    rate = np.zeros(shape)
+    example = np.full(shape, -1, dtype=np.int64)
+    best = np.full(shape, np.inf)
+    for n, (i, j, k) in enumerate(idx):
+        rate[i, j, k] += lib.success[n] / cfg.realisations
+        if lib.success[n] and lib.cost[n] < best[i, j, k]:
+            best[i, j, k], example[i, j, k] = lib.cost[n], n
+    run.save_arrays("sweep", R=axes[0], C=axes[1], A=axes[2], success_rate=rate, example=example)
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_grid(run.plots_dir / "rca_grid.png", axes, lib, example, columns=cfg.figure_columns,
+              title=f"{int(lib.success.sum())} of {len(lib)} clones succeeded "
+                    f"({cfg.realisations} per point)")
+    plot_success(run.plots_dir / "success_rate.png", axes, rate)
+    ok = lib.success
+    points = [{"R": float(axes[0][i]), "C": float(axes[1][j]), "A": float(axes[2][k]),
+               "success_rate": float(rate[i, j, k])}
+              for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
+    wall = lib.wall_time_s
+    return {
+        "n_clones": len(lib), "n_success": int(ok.sum()), "success_fraction": float(ok.mean()),
+        "n_points": int(np.prod(shape)), "n_points_reached": int((rate > 0).sum()),
+        "points": points,
+        "distances_successful": distances(lib.target[ok], lib.achieved[ok]),
+        "distances_all": distances(lib.target, lib.achieved),
+        "generations": {"mean": float(lib.generations.mean()),
+                        "mean_successful": float(lib.generations[ok].mean()) if ok.any() else None},
+        "wall_per_clone_s": {"median": float(np.median(wall)), "p90": float(np.percentile(wall, 90)),
+                             "total": float(wall.sum())},
+        "ga_params": _ga_params(cfg),
+    }
+
+
+RCA_SWEEP_JOB = JobSpec(name="rca_sweep", func=rca_sweep, schema=RCASweepConfig, check=check,
+                        doc="GA clones over the (R, C, A) grid of §5.1: library, success rates, fig 5.3")
