@@ -76,11 +76,11 @@ def test_small_packing_settles_and_measures(tmp_path):
     cfg.write_text(
         "job: packing\nseeds: [0, 1]\n"
         "shapes:\n"
-        "  - {kind: disk, params: {radius: 0.8, n_nodes: 32}, count: 12}\n"
-        "  - {kind: ellipse, params: {a: 1.0, b: 0.6, n_nodes: 32}, count: 12}\n"
-        "setup: {per_row: 6, spacing: 3.0, box_width: 12.0, box_height: null, speed: 2.0,\n"
+        "  - {kind: disk, params: {radius: 0.8, n_nodes: 32}, count: 20}\n"
+        "  - {kind: ellipse, params: {a: 1.0, b: 0.6, n_nodes: 32}, count: 20}\n"
+        "setup: {per_row: 4, spacing: 3.0, box_width: 12.0, box_height: null, speed: 2.0,\n"
         "        k_n: 1.0e8, max_steps: 20000, checkpoint_every: 2000, chunk: 250}\n"
-        "measure: {rve_diameter: 8.0}\n")
+        "measure: {rve_diameter: 7.0}\n")
     run = run_config(cfg, out=tmp_path / "runs", progress=False)
     res = load_run(run.path)
     assert res.record["status"] == "complete"
@@ -89,6 +89,7 @@ def test_small_packing_settles_and_measures(tmp_path):
         assert row["reached_rest"]
         # A settled packing of convex grains: φ well above a gas and below the
         # hexagonal-disk maximum π/(2√3) ≈ 0.907; Z between 2 and 6.
+        assert row["n_phi"] >= 3
         assert 0.6 < row["phi"] < 0.907
         assert 2.0 < row["Z"] < 6.0
     assert res.results["phi_std"] >= 0
@@ -96,4 +97,5 @@ def test_small_packing_settles_and_measures(tmp_path):
               "plots/force_chains_seed1.png", "vtk/grains_seed0.vtp", "checkpoints/seed1.npz"):
         assert (run.path / f).exists(), f
     arrays = np.load(run.path / "packing_seed0.npz")
-    assert arrays["x"].shape == (24, 2) and np.all(arrays["normal_force"] > 0)
+    assert arrays["x"].shape == (40, 2) and np.all(arrays["normal_force"] > 0)
+    assert (run.path / "plots/rve_study.png").exists()
