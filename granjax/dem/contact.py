@@ -204,11 +204,14 @@ class BroadPhase:
     """Host-side owner of the jax-md neighbour list (free space, cell list, OrderedSparse).
 
     ``build(state, old)`` returns fresh `Contacts` (history carried over from
-    ``old``); it reallocates the jax-md list when it overflows, loudly.
+    ``old``); it reallocates the jax-md list when it overflows, loudly. The
+    cell-list box covers the grains (or ``domain`` = (lo, hi), e.g. the walls'
+    box) plus a cutoff; grains leaving it trigger a reallocation (positions are
+    wrapped by jax-md's cell hash, so nothing is missed in between).
     """
 
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
-                 node_capacity: int | None = None, verbose: bool = True):
+                 node_capacity: int | None = None, domain=None, verbose: bool = True):
         from jax_md import partition, space
 
         if not skin > 0:
@@ -226,13 +229,19 @@ class BroadPhase:
         self._nbrs = None
         self._lo = None
         self._box = None
+        self.domain = None if domain is None else (np.asarray(domain[0], float),
+                                                   np.asarray(domain[1], float))
         self.reallocations = []
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity",))
         self._count_nodes = jax.jit(count_culled_nodes, static_argnames=("smooth_margin",))
 
     def _allocate(self, x):
         lo = x.min(0) - self.cutoff
-        box = (x.max(0) + self.cutoff) - lo
+        hi = x.max(0) + self.cutoff
+        if self.domain is not None:  # a known container: allocate once for all of it
+            lo = np.minimum(lo, self.domain[0] - self.cutoff)
+            hi = np.maximum(hi, self.domain[1] + self.cutoff)
+        box = hi - lo
         box = np.maximum(box, 3.5 * self.cutoff)
         self._lo, self._box = jnp.asarray(lo), jnp.asarray(box)
         self._fns = self._partition.neighbor_list(
@@ -373,7 +382,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         c_s = x_s + 0.5 * pen[:, None] * n_s
         f_i = sign * f_q
         f_el = seg(f_i)
-        fabs = jnp.sqrt(jnp.sum(f_q * f_q, -1))
+        fabs = laws.safe_sqrt(jnp.sum(f_q * f_q, -1))
         fsum = seg(fabs)
         point = seg(fabs[:, None] * c_s) / jnp.where(fsum > 0, fsum, 1.0)[:, None]
         ti = seg(cross(c_s - xi[pair], f_i))
@@ -393,7 +402,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         has = first < cap
         fc = jnp.minimum(first, cap - 1)
         nn = n_s[fc]
-        nlen = jnp.sqrt(jnp.sum(nn * nn, -1, keepdims=True))
+        nlen = laws.safe_sqrt(jnp.sum(nn * nn, -1, keepdims=True))
         nhat = nn / jnp.where(nlen > 0, nlen, 1.0)
         delta = jnp.where(has, dmax, 0.0)
         f_i = (sign[fc] * params.k_n * delta[:, None]) * nhat
@@ -431,7 +440,7 @@ def wall_phase(state, templates, params) -> PairGeometry:
         f = (t * wgt)[..., None] * nrm
         c = xwb + 0.5 * pen[..., None] * nrm
         f_el = f.sum(2)
-        fabs = jnp.sqrt(jnp.sum(f * f, -1))
+        fabs = laws.safe_sqrt(jnp.sum(f * f, -1))
         fsum = fabs.sum(2)
         point = (fabs[..., None] * c).sum(2) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
         ti = cross(c - xc, f).sum(2)

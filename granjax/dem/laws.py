@@ -59,6 +59,12 @@ def _safe_norm(v, axis=-1, keepdims=False):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def safe_sqrt(x):
+    """√max(x, 0) with a zero (not NaN) derivative at 0 (double-where)."""
+    ok = x > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+
+
 def _safe_div(a, b):
     ok = b != 0
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
@@ -195,7 +201,7 @@ def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, *, k_ratio, mu, e_n, e_t,
     n = _safe_div(f_el, fmag)
     p_eff = jnp.clip(_safe_div(delta * k_eff, fmag), P_MIN, P_MAX)
     vn = jnp.dot(v_rel, n)
-    c_n = damping_beta(e_n, p_eff) * jnp.sqrt(jnp.maximum(m_eff * k_eff, 0.0))
+    c_n = damping_beta(e_n, p_eff) * safe_sqrt(m_eff * k_eff)
     fn = jnp.maximum(fmag - c_n * vn, 0.0)
     v_t = v_rel - vn * n
     k_t = k_ratio * k_eff
@@ -205,7 +211,7 @@ def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, *, k_ratio, mu, e_n, e_t,
     ft = proj * _safe_div(old_len, _safe_norm(proj))
     if increment:
         ft = ft - k_t * v_t * dt
-    c_t = damping_beta(e_t, p_eff) * jnp.sqrt(jnp.maximum(m_eff * k_t, 0.0))
+    c_t = damping_beta(e_t, p_eff) * safe_sqrt(m_eff * k_t)
     f_t = ft - c_t * v_t
     cap = mu * fn
     f_t_len = _safe_norm(f_t)

@@ -201,7 +201,6 @@ def remove(state: State, indices) -> State:
     if idx.size and (idx.min() < 0 or idx.max() >= state.n_grains):
         raise ValueError(f"indices must be in [0, {state.n_grains}), got {idx.min()}..{idx.max()}")
     active = state.active.at[idx].set(False)
-    z = jnp.zeros_like
     keep = active[:, None]
     return state.replace(active=active, v=jnp.where(keep, state.v, 0.0),
                          w=jnp.where(active if state.dim == 2 else keep, state.w, 0.0),

@@ -15,9 +15,10 @@ N_STEPS = 150
 @pytest.fixture(scope="module")
 def setup():
     # Two disks in a glancing, frictional, damped collision, smooth interpolation and
-    # softplus contact activation (ε = 1e-4 R), float64.
+    # softplus contact activation (ε = 1e-4 R), float64; they touch (overlap ≈ 0.01 R)
+    # from the start and stay in contact during the run.
     tmpl = disk(R, n_nodes=48, spacing=R / 8)
-    s = dem.init_state([[0, 0], [2 * R - 0.01 * R, 0.4 * R]], tmpl, v=[[0.5, 0], [-0.5, 0]],
+    s = dem.init_state([[0, 0], [1.95 * R, 0.4 * R]], tmpl, v=[[0.5, 0], [-0.5, 0]],
                        w=[3.0, 0.0])
     p = dem.make_params(2, dt=1e-6, k_n=1e9, mu=0.3, e_n=0.6, e_t=0.6, gravity=[0, 0],
                         smooth=True, smooth_eps=1e-4 * R)
@@ -62,7 +63,12 @@ def test_gradients_match_central_differences(setup, rng):
     for which, direction, h in cases:
         ad = float(jnp.vdot(grads[which], direction))
         fd = _central(f, args, which, direction, h)
-        assert ad != 0.0
+        assert ad != 0.0 and fd != 0.0
         # float64: agreement to 1e-5 relative (FD round-off ≈ 1e-16/1e-9 ≈ 1e-7, plus the
         # O(h²) term).
         assert abs(ad - fd) <= 1e-5 * abs(fd) + 1e-12, (which, ad, fd)
+    # Separated grains (no contact anywhere): gradients must be finite, not NaN
+    # (double-where square roots where the contact switches off).
+    apart = (args[0], args[1], args[2].at[1, 0].add(0.5 * R))
+    for gr in g(*apart):
+        assert bool(jnp.all(jnp.isfinite(gr)))

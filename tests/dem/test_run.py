@@ -158,6 +158,6 @@ def test_vmapped_batch_equals_individual_runs():
     for b in range(3):
         sb, _ = single(states[b], conts[b], params[b])
         np.testing.assert_allclose(np.asarray(batched[0].v[b]), np.asarray(sb.v), atol=1e-12)
-    # The batch members really differ (restitution changes the outgoing speeds).
+    # The batch members really differ (stiffness and restitution change the collision).
     v_out = np.asarray(batched[0].v)[:, 0, 0]
-    assert v_out[0] > v_out[1] > v_out[2]
+    assert np.min(np.abs(np.diff(v_out))) > 0.05

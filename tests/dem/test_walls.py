@@ -42,7 +42,6 @@ def test_frustum_distance_is_euclidean_near_the_wall(rng):
     f = walls.frustum()
     assert f.n_walls == 2  # cone + floor
     cone = _one(f, 0)
-    zs = np.linspace(-0.05, 0.2, 4001)
     r_of = lambda z: 0.035 + (0.049 - 0.035) * z / 0.114
     for _ in range(10):
         z = rng.uniform(0.01, 0.1)
@@ -50,8 +49,10 @@ def test_frustum_distance_is_euclidean_near_the_wall(rng):
         a = rng.uniform(0, 2 * np.pi)
         pt = np.array([rho * np.cos(a), rho * np.sin(a), z])
         s, n = _sd(cone, jnp.asarray(pt[None]))
+        zs = np.linspace(z - 0.01, z + 0.01, 20001)  # step 1e-6 m around the foot point
         brute = np.min(np.hypot(r_of(zs) - rho, zs - z))
-        assert abs(float(s[0]) - brute) < 1e-7  # sampling step 6e-5 m, distance error O(step²)
+        # Sampling error ≤ step²/(8·dist) ≈ 1e-10 m.
+        assert abs(float(s[0]) - brute) < 1e-9
         # normal: unit, pointing inward and slightly up (the wall leans outward)
         nn = np.asarray(n[0])
         assert abs(np.linalg.norm(nn) - 1) < 1e-12 and nn[2] > 0
