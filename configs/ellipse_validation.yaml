@@ -5,5 +5,5 @@ aspect_ratios: [1.0, 0.7, 0.5, 0.3]
 n_grains: 200
 n_nodes: 64
 seeds: [0, 1]
-rve_diameter: 30.0
+rve_diameter: 20.0
 setup: {mu: 0.0, spacing: 4.0, per_row: 15, box_width: 60.0, box_height: null, max_steps: 60000}

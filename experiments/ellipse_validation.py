@@ -44,10 +44,14 @@ def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str,
     setup = Pluviation(dim=2, **dataclasses.asdict(cfg.setup))
     total = len(cfg.aspect_ratios) * len(cfg.seeds)
     done = 0
-    for A in cfg.aspect_ratios:
-        a = float(np.sqrt(cfg.area / (np.pi * A)))
-        tpl = gs.ellipse(a, A * a, n_nodes=cfg.n_nodes)
-        for seed in cfg.seeds:
+    # Seeds outer: a whole φ(A) curve is done before the next seed starts, so an
+    # interrupted run (resumed with `granjax run --resume`) has usable curves.
+    shapes = {A: gs.ellipse(float(np.sqrt(cfg.area / (np.pi * A))),
+                            A * float(np.sqrt(cfg.area / (np.pi * A))), n_nodes=cfg.n_nodes)
+              for A in cfg.aspect_ratios}
+    for seed in cfg.seeds:
+        for A in cfg.aspect_ratios:
+            tpl = shapes[A]
             key = f"{A:.3f}/{seed}"
             done += 1
             if key in rows:
