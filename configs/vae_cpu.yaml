@@ -1,25 +1,26 @@
-# CPU-sized grain VAE (Tables 5.2/5.3 layout, widths ÷ 4), trained on a set that a shared 2-core
-# CPU finishes in a session:   granjax run configs/vae_cpu.yaml
+# CPU-sized grain VAE (the Tables 5.2/5.3 layout with widths ÷ 8: 8-16-32-64-128, hidden 256,
+# d = 20), sized so that a shared 2-core CPU finishes it in a session:
+#   granjax run configs/vae_cpu.yaml
 # Data: random smooth outlines (granjax.latent.data.random_outlines); set data.n_ga > 0 to add GA
 # clones over (R, C, A) (seconds each on a CPU). Images per SPEC G5, cached under data.cache_dir.
 job: vae_train
 seed: 0
 data:
-  n_fourier: 1200
+  n_fourier: 600
   n_ga: 0
   ga_max_generations: 80
   holdout: 0.1
 model:
-  widths: [16, 32, 64, 128, 256]
-  hidden: 512
+  widths: [8, 16, 32, 64, 128]
+  hidden: 256
   latent_dim: 20
 optim:
-  epochs: 12
+  epochs: 8
   batch_size: 32
   learning_rate: 0.002
   beta: 1.0
   checkpoint_every: 4
 pixel_size: 0.045        # m per pixel of decoded grains (§5.2)
-n_rca: 64
-physicality_directions: 32
+n_rca: 60
+physicality_directions: 24
 physicality_radii: [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0]

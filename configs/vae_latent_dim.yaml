@@ -4,7 +4,7 @@
 job: vae_latent_dim
 seed: 0
 data:
-  n_fourier: 1200
+  n_fourier: 600
   n_ga: 0
   holdout: 0.1
 model:
@@ -16,5 +16,5 @@ optim:
   batch_size: 32
   learning_rate: 0.002
   checkpoint_every: 8
-latent_dims: [2, 4, 8, 20]
-n_rca: 48
+latent_dims: [2, 8, 20]
+n_rca: 60

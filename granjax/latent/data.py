@@ -80,7 +80,7 @@ class GrainImages:
 def _resample_batch(outlines: np.ndarray, n: int) -> np.ndarray:
     from granjax.shape.outline import resample_closed
 
-    return np.stack([resample_closed(o, n) for o in outlines])
+    return np.stack([resample_closed(o, n)[0] for o in outlines])
 
 
 def random_targets(n: int, *, seed: int, box=RCA_BOX) -> np.ndarray:
@@ -268,8 +268,11 @@ def build_dataset(*, n_fourier: int, n_ga: int, seed: int, cache_dir="runs/.cach
     parts = []
     if n_fourier:
         f = cache / f"fourier_{n_fourier}_s{seed}.npz"
-        if f.exists():
-            parts.append(GrainImages.load(f))
+        # random_outlines draws outline after outline, so a larger cached set's prefix is this set
+        larger = sorted((int(g.stem.split("_")[1]), g) for g in cache.glob(f"fourier_*_s{seed}.npz")
+                        if g.stem.split("_")[1].isdigit() and int(g.stem.split("_")[1]) >= n_fourier)
+        if larger:
+            parts.append(GrainImages.load(larger[0][1]).select(slice(0, n_fourier)))
         else:
             part = from_outlines(random_outlines(n_fourier, seed=seed), "fourier")
             part.save(f)

@@ -32,7 +32,7 @@ __all__ = ["DataConfig", "ModelConfig", "OptimConfig", "VAE_LATENT_DIM_JOB", "VA
 class DataConfig:
     """The grain image set (`granjax.latent.data.build_dataset`)."""
 
-    n_fourier: int = param(1200, ge=0, help="random smooth star-shaped outlines")
+    n_fourier: int = param(600, ge=0, help="random smooth star-shaped outlines")
     n_ga: int = param(0, ge=0, help="GA clone targets uniform over (R, C, A) (only successful clones are kept)")
     ga_max_generations: int = param(80, ge=1, help="GA generation limit (thesis: 500)")
     holdout: float = param(0.1, gt=0, lt=1, help="held-out fraction")
@@ -43,8 +43,8 @@ class DataConfig:
 class ModelConfig:
     """VAE sizes (Tables 5.2 / 5.3; thesis: widths 64…1024, hidden 2048, d = 20)."""
 
-    widths: tuple[int, ...] = param((16, 32, 64, 128, 256), ge=1, help="5 encoder conv widths")
-    hidden: int = param(512, ge=1, help="encoder linear layer width")
+    widths: tuple[int, ...] = param((8, 16, 32, 64, 128), ge=1, help="5 encoder conv widths")
+    hidden: int = param(256, ge=1, help="encoder linear layer width")
     latent_dim: int = param(20, ge=1, help="latent size d")
 
 
@@ -122,7 +122,9 @@ def _quality(model, held_out, n_rca):
         k = min(n_rca, len(held_out))
         ge = grain_errors(held_out[:k], ev.reconstructions[:k])
         err = ge["abs_error"]
-        out.update({f"rca_abs_error_{n}": float(np.nanmean(err[:, i])) for i, n in enumerate("RCA")})
+        ok = ~np.isnan(err[:, 0])
+        out.update({f"rca_abs_error_{n}": float(np.mean(err[ok, i])) if ok.any() else None
+                    for i, n in enumerate("RCA")})
         out["rca_n"] = int(k)
         out["rca_failed"] = int(np.isnan(err[:, 0]).sum())
     return ev, out
@@ -164,11 +166,14 @@ def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
     ck = restore(run.path / "vae_checkpoints")
     space = LatentSpace.from_pca(model, ck.pca)
     ev, quality = _quality(model, held_out, cfg.n_rca)
-    grid, values = space.subspace_grid()
+    # S of eq 5.6 needs d >= 4; smaller latent spaces show the plane of their first two axes
+    axes, fixed = ((2, 3), None) if space.dim >= 4 else ((0, 1), {})
+    grid, values = space.subspace_grid(axes, fixed=fixed)
     decoded = np.asarray(space.decode(grid))
-    run.savefig(grid_figure(decoded, values, title="decoded grains over S (eq 5.6)"), "latent_grid_S")
-    wide, wvalues = space.subspace_grid(lo=-8.0, hi=8.0, spacing=1.6)
-    run.savefig(grid_figure(np.asarray(space.decode(wide)), wvalues, title="S out to ±8"), "latent_grid_S_wide")
+    run.savefig(grid_figure(decoded, values, axes=axes, title="decoded grains over S (eq 5.6)"), "latent_grid_S")
+    wide, wvalues = space.subspace_grid(axes, fixed=fixed, lo=-8.0, hi=8.0, spacing=1.6)
+    run.savefig(grid_figure(np.asarray(space.decode(wide)), wvalues, axes=axes, title="S out to ±8"),
+                "latent_grid_S_wide")
     from granjax.latent import check_physical
 
     phys_grid = np.array([[check_physical(im).physical for im in row] for row in decoded])

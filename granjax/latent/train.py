@@ -350,7 +350,7 @@ def image_outline(image, *, n_points: int = 256) -> np.ndarray | None:
         t = from_image(image, pixel_size=1.0, keep_largest=True, n_nodes=n_points)
     except ValueError:
         return None
-    return resample_closed(outline_of(t), n_points)
+    return resample_closed(outline_of(t), n_points)[0]
 
 
 def grain_errors(originals, reconstructions, *, n_points: int = 256) -> dict[str, np.ndarray]:

@@ -73,8 +73,8 @@ class VAEConfig:
 
 THESIS_CONFIG = VAEConfig()
 """Tables 5.2 / 5.3 exactly: widths 64…1024, hidden 2048, d = 20 (GPU-sized)."""
-CPU_CONFIG = VAEConfig(widths=(16, 32, 64, 128, 256), hidden=512, latent_dim=20)
-"""Same layers with widths ÷ 4 (about 1/16 of the thesis model's multiply-adds)."""
+CPU_CONFIG = VAEConfig(widths=(8, 16, 32, 64, 128), hidden=256, latent_dim=20)
+"""Same layers with widths ÷ 8 (about 1/64 of the thesis model's multiply-adds and weights)."""
 
 
 class Encoder(nnx.Module):

@@ -16,7 +16,7 @@ def test_vae_train_job_writes_a_resumable_run(tmp_path):
 job: vae_train
 seed: 0
 data: {{n_fourier: 40, n_ga: 0, holdout: 0.2, cache_dir: "{tmp_path / 'cache'}"}}
-model: {{widths: [2, 4, 4, 8, 8], hidden: 8, latent_dim: 3}}
+model: {{widths: [2, 4, 4, 8, 8], hidden: 8, latent_dim: 4}}
 optim: {{epochs: 2, batch_size: 16, learning_rate: 0.01, checkpoint_every: 1}}
 n_rca: 4
 physicality_directions: 2
@@ -29,7 +29,7 @@ physicality_radii: [0.0, 8.0]
     assert 0 <= res["held_out"]["iou_mean"] <= 1
     assert (run.path / "plots" / "latent_grid_S.png").is_file()
     ck = restore(run.path / "vae_checkpoints")
-    assert ck.epoch == 2 and ck.pca["components"].shape == (3, 3)
+    assert ck.epoch == 2 and ck.pca["components"].shape == (4, 4)
     # the stored PCA whitens the training latents: its scales are the stds reported
     np.testing.assert_allclose(ck.pca["scale"], res["pca_scale"], rtol=1e-12)
     # resuming a finished run trains no more epochs and reproduces the same history

@@ -36,10 +36,11 @@ def test_cpu_sized_model_has_the_same_layout_with_smaller_widths():
     assert [s[-1] for s in shapes["encoder"][:5]] == list(CPU_CONFIG.widths)
     assert shapes["decoder"][-1] == (1, 64, 64, 1)
     full = abstract_vae(THESIS_CONFIG)
-    # widths ÷ 4 → conv weights ÷ 16: parameter count 1/16 of the thesis model's up to biases and
-    # the d-sized layers, which are not divided (so within a factor 1.1 of 1/16)
+    # widths ÷ 8 → conv and hidden weights ÷ 64: parameter count 1/64 of the thesis model's up to
+    # biases and the d-sized layers (μ, log σ², first decoder layer), which shrink only ÷ 8 (their
+    # 13k weights are 4 % of 1/64 of the thesis model's 19.6 M), so within a factor 1.1 of 1/64
     ratio = count_params(model) / count_params(full)
-    assert 1 / 16 <= ratio <= 1.1 / 16
+    assert 1 / 64 <= ratio <= 1.1 / 64
 
 
 @pytest.mark.parametrize("bad", [dict(widths=(1, 2, 3)), dict(latent_dim=0), dict(hidden=-1),
