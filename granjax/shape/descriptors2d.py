@@ -416,14 +416,38 @@ def _shrinking_ball(x, normal, stride: int, n_near: int = 64):
     radii = jnp.min(jnp.where(ok, d2 / (2.0 * jnp.where(ok, dn, 1.0)), jnp.inf), axis=1)
     k = jnp.argmax(radii)
     centre = xs[k] - radii[k] * ns[k]
-    dist2 = jnp.sum((centre - x) ** 2, axis=-1)
+    dist2 = (centre[0] - x[:, 0]) ** 2 + (centre[1] - x[:, 1]) ** 2
     _, near = jax.lax.top_k(-dist2, min(n_near, x.shape[0]))
     # The strided samples keep the search from escaping through gaps between
     # the near samples; the near ones set the contacts to full resolution.
     obstacles = jnp.concatenate([x[near], xs], axis=0)
     spacing = jnp.sqrt(jnp.sum((xs[1] - xs[0]) ** 2))
-    return _pattern_ascent(lambda c: jnp.min(jnp.sum((c - obstacles) ** 2, axis=-1)), centre,
-                           jnp.min(dist2), spacing, n_iter=16)
+    return _pattern_ascent_points(obstacles, centre, jnp.min(dist2), spacing, n_iter=16)
+
+
+def _pattern_ascent_points(obstacles, centre, f2_centre, step, n_iter: int):
+    """`_pattern_ascent` of f² = min squared distance to ``obstacles`` [m, 2].
+
+    The same search, written on the x and y components separately: XLA then
+    fuses each iteration into one loop over [8, m] instead of reducing a
+    trailing axis of length 2 (~10x faster on CPU; identical arithmetic).
+    """
+    compass = jnp.asarray(_COMPASS, centre.dtype)
+    ox, oy = obstacles[:, 0], obstacles[:, 1]
+
+    def body(_, carry):
+        c, best, delta = carry
+        tx = c[0] + delta * compass[:, 0]
+        ty = c[1] + delta * compass[:, 1]
+        vals = jnp.min((tx[:, None] - ox) ** 2 + (ty[:, None] - oy) ** 2, axis=1)
+        k = jnp.argmax(vals)
+        better = vals[k] > best
+        trial = jnp.stack([tx[k], ty[k]])
+        return (jnp.where(better, trial, c), jnp.where(better, vals[k], best),
+                jnp.where(better, delta, 0.5 * delta))
+
+    _, best, _ = jax.lax.fori_loop(0, n_iter, body, (centre, f2_centre, step))
+    return jnp.sqrt(best)
 
 
 # Eight compass directions of the pattern search below.
