@@ -314,7 +314,13 @@ class BroadPhase:
 
 # ------------------------------------------------------------------------------ narrow phase
 def _query_nodes(state, pairs, templates, frames, margin):
-    """World positions of the nodes of both directions and their culling mask."""
+    """Culling mask [P, 2, M] of the nodes of both directions (cheap, in the query's body frame).
+
+    A node p of the query grain q can only be inside the host h if it lies within the
+    host's bounding radius of h's centroid: |p − d|² < (r_h + margin)² with
+    d = R_qᵀ (x_h − x_q), one dot product per node; the full transforms are done
+    for the survivors only (after compaction).
+    """
     n = state.n_grains
     i, j = pairs[:, 0], pairs[:, 1]
     valid = i < n
@@ -324,12 +330,13 @@ def _query_nodes(state, pairs, templates, frames, margin):
     hgr = jnp.stack([jc, ic], 1)  # host grain
     tq, th = state.template[q], state.template[hgr]
     nodes, weight, nmask = _template_nodes(templates, tq)
-    xw = state.x[q][:, :, None, :] + jnp.einsum("pkab,pkmb->pkma", frames[q], nodes)
-    rel = xw - state.x[hgr][:, :, None, :]
-    y = jnp.einsum("pkba,pkmb->pkma", frames[hgr], rel)
+    dvec = jnp.einsum("pkba,pkb->pka", frames[q], state.x[hgr] - state.x[q])  # [P, 2, d]
     reach = templates.radius[th] + margin
-    mask = (jnp.sum(y * y, -1) < (reach * reach)[..., None]) & nmask & valid[:, None, None]
-    return q, hgr, th, xw, y, weight, mask
+    lim = reach * reach - jnp.sum(dvec * dvec, -1)  # [P, 2]
+    node_sq = jnp.sum(nodes * nodes, -1)
+    mask = (node_sq - 2.0 * jnp.einsum("pkmd,pkd->pkm", nodes, dvec) < lim[..., None])
+    mask = mask & nmask & valid[:, None, None]
+    return q, hgr, th, tq, weight, mask
 
 
 def count_culled_nodes(state, pairs, templates, smooth_margin: float = 0.0):
@@ -342,9 +349,9 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2)."""
     frames = _frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
-    q, hgr, th, xw, y, weight, mask = _query_nodes(state, contacts.pairs, templates, frames,
-                                                   margin)
-    p, _, m, d = xw.shape
+    q, hgr, th, tq, weight, mask = _query_nodes(state, contacts.pairs, templates, frames, margin)
+    p, _, m = mask.shape
+    d = state.dim
     total = p * 2 * m
     cap = contacts.node_capacity
     mflat = mask.reshape(-1)
@@ -355,10 +362,16 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     slot = selc // m  # index into [P * 2]
     pair = slot // 2
     direction = slot % 2
-    y_s = y.reshape(total, d)[selc]
-    x_s = xw.reshape(total, d)[selc]
     w_s = weight.reshape(total)[selc]
     host = hgr.reshape(-1)[slot]
+    query = q.reshape(-1)[slot]
+    node = selc % m
+    if templates.n_templates == 1:
+        p_s = templates.nodes[0][node]
+    else:
+        p_s = templates.nodes[tq.reshape(-1)[slot], node]
+    x_s = state.x[query] + jnp.einsum("sab,sb->sa", frames[query], p_s)
+    y_s = jnp.einsum("sba,sb->sa", frames[host], x_s - state.x[host])
     if templates.n_templates == 1:
         phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
     else:

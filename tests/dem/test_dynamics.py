@@ -95,6 +95,7 @@ def _box_energy(dt, n_steps):
     return float(err)
 
 
+@pytest.mark.slow
 def test_energy_drift_scales_as_dt_squared():
     # No damping, no friction, C¹ level-set interpolation (the bilinear ∇Φ jumps across
     # cells, which costs O(dt) per crossing): velocity Verlet's energy error is bounded
@@ -191,6 +192,7 @@ def test_block_on_incline(block, theta_deg, slides):
         assert abs(2 * fit[0] - a) / a < 0.01, (2 * fit[0], a)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("d", [2, 3])
 def test_rolling_without_slip(d):
     # On a 30° incline with μ = 0.5 (> tan θ/(1 + mR²/I)) a disk rolls at

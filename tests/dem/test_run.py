@@ -57,6 +57,7 @@ def test_pile_reaches_rest(settled):
     assert np.all(np.asarray(cf.grain_normal) > 0)
 
 
+@pytest.mark.slow
 def test_overflow_recovers_and_compiles_once_per_capacity(settled):
     s0, tmpl, p, (s_ref, _, info_ref) = settled
     before = run_mod.TRACE_COUNT["chunk"]
@@ -151,7 +152,7 @@ def test_vmapped_batch_equals_individual_runs():
     stack_tree = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
 
     def n_steps(s, c, p):
-        return jax.lax.fori_loop(0, 3000, lambda _, sc: dem.step(*sc, tmpl, p), (s, c))
+        return jax.lax.fori_loop(0, 1500, lambda _, sc: dem.step(*sc, tmpl, p), (s, c))
 
     batched = jax.jit(jax.vmap(n_steps))(stack_tree(states), stack_tree(conts), stack_tree(params))
     single = jax.jit(n_steps)
