@@ -135,7 +135,7 @@ def plot_grid(path, axes, lib, example, *, columns: int = 0, title: str | None =
     rows = -(-nc // cols)
     cell = 0.55
     fig, panels = plt.subplots(rows, cols, squeeze=False,
-                               figsize=(cols * (len(Rs) * cell + 0.8), rows * (len(As) * cell + 0.9)))
+                               figsize=(cols * (len(Rs) * cell + 0.8), rows * (len(As) * cell + 1.3)))
     for p, ax in enumerate(panels.ravel()):
         if p >= nc:
             ax.axis("off")

@@ -1,0 +1,109 @@
+"""Benchmark: the 2D GA cloner of §5.1 (granjax.cloning) at thesis settings.
+
+Prints the device, then
+
+1. the population cost (eq. 5.4: 8 control points → 500 spline samples →
+   R, C, A, sharp-corner / self-intersection / bottleneck penalties) for the
+   two call sizes the GA uses (64 and 256 individuals): compile time (first
+   call) and steady-state run time, as population evaluations per second;
+2. single clones (`clone_2d`) of targets spread over the sweep grid:
+   median and 90th-percentile wall time per clone, generations used;
+3. a batch of lockstep GAs (`clone_batch`) over targets spread over the grid:
+   wall time per clone (batch wall / clones), evaluations per second.
+
+Compile time is excluded from 2 and 3 (the cost function is compiled for
+both call sizes first). float32, as in production (no x64). Run:
+``python benchmarks/bench_cloning.py [--single 4] [--batch 32] [--max-generations 500]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from granjax.cloning import GAParams, clone_2d, clone_batch
+from granjax.cloning.cost import population_cost_fn
+from granjax.cloning.ga2d import _CALL_SIZES, initial_control_points, polar_to_xy
+
+
+def grid_targets(n: int, seed: int = 0) -> list[tuple[float, float, float]]:
+    """n targets drawn from the sweep grid of §5.1 (R 0.2–1, C 0.7–1, A 0.2–1, step 0.1)."""
+    rng = np.random.default_rng(seed)
+    R = rng.integers(2, 11, n) / 10
+    C = rng.integers(7, 11, n) / 10
+    A = rng.integers(2, 11, n) / 10
+    return [(float(r), float(c), float(a)) for r, c, a in zip(R, C, A)]
+
+
+def bench_cost(repeats: int):
+    fn = population_cost_fn(GAParams())
+    rng = np.random.default_rng(1)
+    base = initial_control_points(0.6, 8, 300.0)
+    rows = []
+    for size in _CALL_SIZES:
+        pol = base[None] + np.stack([rng.normal(0, 1, (size, 8)), rng.normal(0, 0.05, (size, 8))], -1)
+        xy = jnp.asarray(polar_to_xy(pol), jnp.float32)
+        tgt = jnp.asarray(np.tile([0.5, 0.9, 0.6], (size, 1)), jnp.float32)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(xy, tgt))
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(xy, tgt))
+            times.append(time.perf_counter() - t0)
+        rows.append((size, compile_s, float(np.median(times)), float(np.min(times))))
+    return rows
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--single", type=int, default=4, help="single clones to time")
+    parser.add_argument("--batch", type=int, default=32, help="targets in the lockstep batch (0: skip)")
+    parser.add_argument("--max-generations", type=int, default=500)
+    args = parser.parse_args()
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
+          f"{len(jax.devices())} device(s), float32")
+    print("\n1. population cost (eq 5.4), one jitted call")
+    print(f"{'P':>5} {'compile s':>10} {'median ms':>10} {'min ms':>8} {'evals/s':>9}")
+    for size, c, med, mn in bench_cost(args.repeats):
+        print(f"{size:>5} {c:>10.2f} {med * 1e3:>10.1f} {mn * 1e3:>8.1f} {size / med:>9.0f}")
+
+    kw = dict(max_generations=args.max_generations)
+    if args.single:
+        print(f"\n2. single clones (clone_2d, population 50, <= {args.max_generations} generations)")
+        walls, gens, ok = [], [], []
+        for k, tgt in enumerate(grid_targets(args.single, seed=2)):
+            t0 = time.perf_counter()
+            res = clone_2d(tgt, key=k, **kw)
+            walls.append(time.perf_counter() - t0)
+            gens.append(res.generations)
+            ok.append(res.success)
+            print(f"   target {tgt}: {walls[-1]:7.2f} s, {res.generations:3d} generations, "
+                  f"success {res.success}, {50 * (res.generations + 1) / walls[-1]:6.0f} evals/s")
+        w = np.asarray(walls)
+        print(f"   per clone: median {np.median(w):.2f} s, p90 {np.percentile(w, 90):.2f} s; "
+              f"per generation: {1e3 * w.sum() / (np.sum(gens) + len(gens)):.1f} ms; "
+              f"{sum(ok)}/{len(ok)} succeeded")
+    if args.batch:
+        targets = grid_targets(args.batch, seed=3)
+        print(f"\n3. lockstep batch (clone_batch, {args.batch} targets over the grid)")
+        t0 = time.perf_counter()
+        res = clone_batch(targets, seeds=list(range(args.batch)), **kw)
+        wall = time.perf_counter() - t0
+        g = np.asarray([r.generations for r in res])
+        evals = 50 * np.sum(g + 1)
+        print(f"   wall {wall:.1f} s = {wall / args.batch:.2f} s per clone; generations: median "
+              f"{np.median(g):.0f}, max {g.max()}; {sum(r.success for r in res)}/{args.batch} succeeded; "
+              f"{evals / wall:.0f} evals/s")
+        print(f"   3,240 clones (the thesis sweep) at this rate: ~{3240 * wall / args.batch / 3600:.1f} h "
+              "(depends on the share of unreachable targets, which run all generations)")
+
+
+if __name__ == "__main__":
+    main()

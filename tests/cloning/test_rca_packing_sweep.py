@@ -1,0 +1,72 @@
+"""The (R, C, A) packing sweep job (experiments/rca_packing_sweep.py, §5.3 / fig 5.5) on a tiny library."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from granjax.cloning import ShapeLibrary
+from granjax.io.config import ConfigError
+from granjax.io.jobs import run_config
+from granjax.shape import descriptors2d as d2
+
+from experiments.rca_packing_sweep import point_templates
+
+
+def _ellipse(a, b, n=500):
+    t = 2 * np.pi * np.arange(n) / n
+    return np.stack([a * np.cos(t), b * np.sin(t)], -1)
+
+
+def _library(path):
+    # Two grid points: (1.0, 1.0, 0.8) with two successful "clones" (ellipses
+    # of aspect 0.8 in GA units), (1.0, 1.0, 0.5) whose only clone failed.
+    outlines = np.stack([_ellipse(11.0, 8.8), _ellipse(10.5, 8.4), _ellipse(14.0, 7.0)])
+    k = len(outlines)
+    lib = ShapeLibrary(outlines=outlines, control_points=outlines[:, ::62], target=np.array(
+        [[1.0, 1.0, 0.8], [1.0, 1.0, 0.8], [1.0, 1.0, 0.5]]), achieved=np.array(
+        [[1.0, 1.0, 0.8], [1.0, 1.0, 0.8], [1.0, 1.0, 0.5]]), cost=np.zeros(k),
+        generations=np.ones(k, int), success=np.array([True, True, False]), seed=np.arange(k),
+        wall_time_s=np.zeros(k), provenance={})
+    return lib.save(path)
+
+
+def test_point_templates_have_the_thesis_area():
+    tpl = point_templates(np.stack([_ellipse(11.0, 8.8), _ellipse(20.0, 4.0)]), area=6.0, n_nodes=48,
+                          density=2650.0)
+    # from_outline integrates the scaled polygon exactly; the 500-gon's area is
+    # the target to rounding, so the template area is 6 m² to ~1e-12.
+    np.testing.assert_allclose(np.asarray(tpl.volume), 6.0, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(tpl.mass), 6.0 * 2650.0, rtol=1e-9)
+
+
+def test_packing_sweep_job_packs_reached_points_and_skips_others(tmp_path):
+    lib_path = _library(tmp_path / "lib.npz")
+    cfg = {"job": "experiments.rca_packing_sweep:RCA_PACKING_JOB", "library": str(lib_path),
+           "shapes_per_packing": 2, "min_shapes": 1, "grains_per_shape": 5, "seeds": [0],
+           "n_nodes": 32, "rve_diameter": 6.0,
+           "setup": {"per_row": 5, "spacing": 3.0, "box_width": 16.0, "box_height": None, "speed": 5.0,
+                     "k_n": 1.0e8, "max_steps": 600, "checkpoint_every": 600, "chunk": 100}}
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    run = run_config(path, out=tmp_path / "runs", name="tiny", progress=False)
+    res = json.loads((run.path / "results.json").read_text())
+    assert res["n_points_packed"] == 1 and res["n_points_skipped"] == 1
+    (row,) = res["rows"]
+    assert row["point"] == [1.0, 1.0, 0.8] and row["n_shapes"] == 2 and row["steps"] == 600
+    assert 0.0 <= row["phi"] <= 1.0 and row["Z"] >= 0.0  # a 600-step run need not have settled
+    with np.load(run.path / "maps.npz") as z:
+        phi = z["phi"]
+        assert phi.shape == (1, 1, 2)
+        # A = 0.5 (index 0) had no successful clone: blank (NaN) cell of fig 5.5.
+        assert np.isnan(phi[0, 0, 0]) and phi[0, 0, 1] == pytest.approx(row["phi"])
+    assert (run.path / "plots" / "phi_Z_maps.png").stat().st_size > 1000
+
+
+def test_packing_sweep_needs_a_library(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump({"job": "experiments.rca_packing_sweep:RCA_PACKING_JOB",
+                                    "library": str(tmp_path / "missing.npz")}))
+    with pytest.raises(ConfigError, match="library"):
+        run_config(path, out=tmp_path / "runs", progress=False)
