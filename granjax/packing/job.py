@@ -73,6 +73,8 @@ class SetupConfig:
     max_steps: int = param(_PLUV["max_steps"], ge=1)
     checkpoint_every: int = param(_PLUV["checkpoint_every"], ge=1, help="steps between checkpoints")
     chunk: int = param(_PLUV["chunk"], ge=1, help="steps per compiled chunk")
+    skin: float | None = param(None, gt=0, unit="m",
+                               help="neighbour-list skin (default: mean bounding radius)")
     ke_ratio: float = param(_PLUV["ke_ratio"], gt=0, help="rest kinetic-energy ratio")
     unbalanced: float = param(_PLUV["unbalanced"], gt=0, help="rest unbalanced-force ratio")
 

@@ -85,7 +85,9 @@ class Pluviation:
     chunk: int = 500
     """steps per compiled chunk (rest and rebuild checks between chunks)."""
     skin: float | None = None
-    """neighbour-list skin, m (default 0.5 × mean bounding radius)."""
+    """neighbour-list skin, m (default: the mean bounding radius). Falling grains
+    move up to ~0.1 m per step; a skin of one radius keeps contact-list
+    rebuilds (each a host round trip) to one every ~10 steps in free fall."""
     checkpoint_every: int = 5_000
     """steps per segment (a checkpoint after each)."""
     ke_ratio: float = 1e-4
@@ -287,7 +289,7 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         steps = int(resume.steps)
         capacity, node_capacity = resume.capacity, resume.node_capacity
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
-    skin = 0.5 * r_mean if setup.skin is None else setup.skin
+    skin = r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
     ke_threshold = setup.ke_ratio * m.sum() * max(setup.gravity, 1e-12) * r_mean
     # One broad phase for all segments (its jitted helpers compile once). It
