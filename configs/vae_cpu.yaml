@@ -6,7 +6,7 @@
 job: vae_train
 seed: 0
 data:
-  n_fourier: 600
+  n_fourier: 1200
   n_ga: 0
   ga_max_generations: 80
   holdout: 0.1
@@ -15,11 +15,11 @@ model:
   hidden: 256
   latent_dim: 20
 optim:
-  epochs: 8
-  batch_size: 32
-  learning_rate: 0.002
+  epochs: 15
+  batch_size: 16
+  learning_rate: 0.003
   beta: 1.0
-  checkpoint_every: 4
+  checkpoint_every: 5
 pixel_size: 0.045        # m per pixel of decoded grains (§5.2)
 n_rca: 60
 physicality_directions: 24

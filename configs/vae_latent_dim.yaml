@@ -4,7 +4,7 @@
 job: vae_latent_dim
 seed: 0
 data:
-  n_fourier: 600
+  n_fourier: 1200
   n_ga: 0
   holdout: 0.1
 model:
@@ -12,9 +12,9 @@ model:
   hidden: 256
   latent_dim: 20         # replaced by each entry of latent_dims
 optim:
-  epochs: 8
-  batch_size: 32
-  learning_rate: 0.002
-  checkpoint_every: 8
+  epochs: 10
+  batch_size: 16
+  learning_rate: 0.003
+  checkpoint_every: 10
 latent_dims: [2, 8, 20]
 n_rca: 60
