@@ -44,23 +44,27 @@ def test_point_templates_have_the_thesis_area():
 def test_packing_sweep_job_packs_reached_points_and_skips_others(tmp_path):
     lib_path = _library(tmp_path / "lib.npz")
     cfg = {"job": "experiments.rca_packing_sweep:RCA_PACKING_JOB", "library": str(lib_path),
-           "shapes_per_packing": 2, "min_shapes": 1, "grains_per_shape": 5, "seeds": [0],
+           "shapes_per_packing": 2, "min_shapes": 1, "grains_per_shape": 3, "seeds": [0],
            "n_nodes": 32, "rve_diameter": 6.0,
-           "setup": {"per_row": 5, "spacing": 3.0, "box_width": 16.0, "box_height": None, "speed": 5.0,
-                     "k_n": 1.0e8, "max_steps": 600, "checkpoint_every": 600, "chunk": 100}}
+           "setup": {"per_row": 4, "spacing": 3.5, "box_width": 16.0, "box_height": None, "speed": 5.0,
+                     "k_n": 1.0e8, "max_steps": 200, "checkpoint_every": 200, "chunk": 100}}
     path = tmp_path / "p.yaml"
     path.write_text(yaml.safe_dump(cfg))
     run = run_config(path, out=tmp_path / "runs", name="tiny", progress=False)
     res = json.loads((run.path / "results.json").read_text())
     assert res["n_points_packed"] == 1 and res["n_points_skipped"] == 1
     (row,) = res["rows"]
-    assert row["point"] == [1.0, 1.0, 0.8] and row["n_shapes"] == 2 and row["steps"] == 600
-    assert 0.0 <= row["phi"] <= 1.0 and row["Z"] >= 0.0  # a 600-step run need not have settled
+    assert row["point"] == [1.0, 1.0, 0.8] and row["n_shapes"] == 2 and row["steps"] == 200
+    # 200 steps do not settle the grains: the RVE may be empty (φ recorded as
+    # null); the job's bookkeeping, not the physics, is tested here (the
+    # packing job's own tests cover settled packings).
+    phi_row = np.nan if row["phi"] is None else row["phi"]
     with np.load(run.path / "maps.npz") as z:
         phi = z["phi"]
         assert phi.shape == (1, 1, 2)
         # A = 0.5 (index 0) had no successful clone: blank (NaN) cell of fig 5.5.
-        assert np.isnan(phi[0, 0, 0]) and phi[0, 0, 1] == pytest.approx(row["phi"])
+        assert np.isnan(phi[0, 0, 0])
+        np.testing.assert_equal(phi[0, 0, 1], phi_row)
     assert (run.path / "plots" / "phi_Z_maps.png").stat().st_size > 1000
 
 
