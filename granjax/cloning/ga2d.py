@@ -188,10 +188,10 @@ def _pairwise_tournament(population, rng: random.Random):
     return [w for w in winners for _ in range(2)]
 
 
-#: Individuals per cost call: a batch is padded to the smallest of these
-#: that holds it, and a larger batch is cut into calls of the largest, so a
-#: whole sweep (whose batch shrinks as GAs finish) compiles at most
-#: len(_CALL_SIZES) shapes instead of one per batch size.
+#: Individuals per cost call: a batch is cut into calls of the largest size
+#: it fills, the rest padded up to the smallest, so a whole sweep (whose
+#: batch shrinks as GAs finish) compiles at most len(_CALL_SIZES) shapes
+#: instead of one per batch size, and pads fewer than 64 individuals.
 _CALL_SIZES = (64, 256)
 
 
@@ -208,12 +208,16 @@ def _evaluate(fn, populations, targets):
     tgt = np.repeat(np.asarray(targets, dtype=np.float64), sizes, axis=0)
     xy = polar_to_xy(polar)
     total = xy.shape[0]
-    calls = []
-    for o in range(0, total, _CALL_SIZES[-1]):
-        n = min(total - o, _CALL_SIZES[-1])
-        size = next(c for c in _CALL_SIZES if c >= n)
+    calls, o = [], 0
+    while o < total:
+        # The largest call size that the remainder fills, else the smallest
+        # one that holds it: padding stays below the smallest size.
+        left = total - o
+        size = max([c for c in _CALL_SIZES if c <= left], default=_CALL_SIZES[0])
+        n = min(left, size)
         idx = np.minimum(np.arange(o, o + size), total - 1)  # pad with the last individual
         calls.append((n, fn(xy[idx], tgt[idx])))
+        o += n
     costs = np.concatenate([np.asarray(c)[:n] for n, (c, _) in calls])
     terms = {k: np.concatenate([np.asarray(t[k])[:n] for n, (_, t) in calls]) for k in calls[0][1][1]}
     out, o = [], 0
