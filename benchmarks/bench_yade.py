@@ -39,6 +39,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -213,6 +214,8 @@ def _gj_case(case: dict) -> dict:
     out["node_transforms_per_step"] = 2 * m_nodes * cap + n * m_nodes
     out["node_transforms_per_s"] = out["node_transforms_per_step"] / tps
     out["node_lookups_per_s"] = (out["node_capacity"] + n * m_nodes * n_walls) / tps
+    out["reallocations"] = [list(r) for r in bp.reallocations]
+    out["cpu_over_wall"] = out["cpu_s"] / max(out["wall_s"], 1e-12)
     out["device"] = str(jax.devices()[0])
     return out
 
@@ -235,16 +238,27 @@ def worker(spec: str) -> None:
 def run_granjax(dtype: str, cases: list, timeout: float) -> list:
     """Spawn one worker for ``dtype`` over ``cases``; returns their result dicts."""
     spec = json.dumps(dict(dtype=dtype, cases=cases))
-    try:
-        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", spec],
-                             capture_output=True, text=True, timeout=timeout, cwd=ROOT)
-        text, err = out.stdout, out.stderr
-    except subprocess.TimeoutExpired as exc:
-        text = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
-        err = f"granjax worker ({dtype}) timed out after {timeout:.0f} s"
+    lines = []
+    proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", spec],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    timer = threading.Timer(timeout, proc.kill)  # a hung worker is killed, its cases reported
+    timer.start()
+    for line in proc.stdout:  # stream: one line per finished case
+        lines.append(line)
+        if line.startswith("GJ_JSON "):
+            r = json.loads(line.split(" ", 1)[1])
+            print(f"# granjax {dtype} {r.get('shape', '?')} N={r.get('N', '?')} {r.get('law')} "
+                  f"{r.get('mode')}: " + (r["error"][:200] if "error" in r else
+                  f"{1e3 * r['time_per_step_s']:.3g} ms/step, compile {r['compile_s']:.1f} s "
+                  f"+ setup {r['setup_s']:.1f} s"), flush=True)
+    proc.wait()
+    killed = not timer.is_alive()
+    timer.cancel()
+    text = "".join(lines)
+    err = f"granjax worker ({dtype}) killed after {timeout:.0f} s" if killed else text[-2000:]
     res = [json.loads(line.split(" ", 1)[1]) for line in text.splitlines()
            if line.startswith("GJ_JSON ")]
-    done = {(r.get("file"), r.get("law"), r.get("mode")) for r in res}
+    done = {(os.path.basename(r.get("file", "")), r.get("law"), r.get("mode")) for r in res}
     for case in cases:
         key = (os.path.basename(case["file"]), case["law"], case["mode"])
         if key not in done:
