@@ -153,6 +153,9 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
         raise ValueError(f"need pixel_size > 0, n_nodes >= 8, grid_size >= 8, density > 0; got "
                          f"{pixel_size}, {n_nodes}, {grid_size}, {density}")
     image = jnp.asarray(image)
+    if topology is None and isinstance(image, jax.core.Tracer):
+        raise ValueError("smooth_template under jax.grad / jit needs topology=contour_topology(image) "
+                         "computed outside the transformation (the contour topology is host-side)")
     topo = contour_topology(np.asarray(jax.lax.stop_gradient(image)), level=level) if topology is None else topology
     poly = contour_points(image, topo, level=level, pixel_size=pixel_size)
     props = polygon_properties(poly)

@@ -183,7 +183,8 @@ class LatentSpace:
         The image → grain step is `granjax.shape.from_image` with the given
         pixel edge length (0.045 m in the thesis's packings). With ``strict``
         a non-physical decode (`check_physical`) raises ValueError naming why;
-        otherwise the largest component is kept and its holes filled.
+        otherwise the largest component is kept and its holes filled. Specks
+        below ``min_speck_px`` are dropped in both modes.
         Returns (template, Physicality).
         """
         from granjax.shape import from_image
@@ -196,7 +197,9 @@ class LatentSpace:
         if strict and not phys.physical:
             raise ValueError(f"z_L decodes to a non-physical grain: {phys.n_components} component(s), "
                              f"{phys.n_holes} hole(s), bottleneck={phys.bottleneck}")
-        t = from_image(img, pixel_size=pixel_size, n_nodes=n_nodes, density=density, keep_largest=not strict)
+        # keep_largest drops the sub-``min_speck_px`` specks the check ignores (strict mode has
+        # already refused real extra components and holes)
+        t = from_image(img, pixel_size=pixel_size, n_nodes=n_nodes, density=density, keep_largest=True)
         return t, phys
 
     def smooth_template(self, z_latent, **kwargs):
