@@ -6,4 +6,4 @@ n_grains: 200
 n_nodes: 64
 seeds: [0, 1]
 rve_diameter: 20.0
-setup: {mu: 0.0, spacing: 4.0, per_row: 15, box_width: 60.0, box_height: null, max_steps: 60000}
+setup: {mu: 0.0, spacing: 5.6, per_row: 10, box_width: 60.0, box_height: null, max_steps: 60000}

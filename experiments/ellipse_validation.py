@@ -34,6 +34,18 @@ class EllipseValidationConfig:
     rve_diameter: float = param(50.0, gt=0, unit="m")
 
 
+def check(cfg: EllipseValidationConfig, source: str) -> None:
+    """Before anything runs: the gas-state grid must fit the most elongated ellipse."""
+    from granjax.io.config import ConfigError
+
+    A = min(cfg.aspect_ratios)
+    diameter = 2 * float(np.sqrt(cfg.area / (np.pi * A)))
+    if cfg.setup.spacing <= diameter:
+        raise ConfigError(f"spacing {cfg.setup.spacing} m must exceed the major axis {diameter:.3g} m "
+                          f"of the A = {A} ellipse of area {cfg.area} m²", key="setup.spacing",
+                          source=source)
+
+
 def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str, Any]:
     import granjax.shape as gs
     from granjax.packing import Pluviation, pluviate
@@ -97,5 +109,5 @@ def _plot(run, table) -> None:
 
 
 JOB = JobSpec(name="experiments.ellipse_validation:JOB", func=ellipse_validation,
-              schema=EllipseValidationConfig,
+              schema=EllipseValidationConfig, check=check,
               doc="φ and Z of frictionless ellipses vs aspect ratio (§5.5, fig 5.8)")
