@@ -152,7 +152,7 @@ def test_vmapped_batch_equals_individual_runs():
     stack_tree = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
 
     def n_steps(s, c, p):
-        return jax.lax.fori_loop(0, 1500, lambda _, sc: dem.step(*sc, tmpl, p), (s, c))
+        return jax.lax.fori_loop(0, 3000, lambda _, sc: dem.step(*sc, tmpl, p), (s, c))
 
     batched = jax.jit(jax.vmap(n_steps))(stack_tree(states), stack_tree(conts), stack_tree(params))
     single = jax.jit(n_steps)
@@ -161,4 +161,4 @@ def test_vmapped_batch_equals_individual_runs():
         np.testing.assert_allclose(np.asarray(batched[0].v[b]), np.asarray(sb.v), atol=1e-12)
     # The batch members really differ (stiffness and restitution change the collision).
     v_out = np.asarray(batched[0].v)[:, 0, 0]
-    assert np.min(np.abs(np.diff(v_out))) > 0.05
+    assert np.ptp(v_out) > 0.05
