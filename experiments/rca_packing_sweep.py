@@ -121,6 +121,7 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     lib = ShapeLibrary.load(cfg.library)
     groups = _points(cfg, lib)
     usable = {k: v[:cfg.shapes_per_packing] for k, v in groups.items() if len(v) >= cfg.min_shapes}
+    n_too_few = len(groups) - len(usable)
     if cfg.max_points:
         usable = dict(list(usable.items())[:cfg.max_points])
     setup = Pluviation(dim=2, **dataclasses.asdict(cfg.setup))
@@ -162,7 +163,7 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     run.plots_dir.mkdir(parents=True, exist_ok=True)
     plot_maps(run.plots_dir / "phi_Z_maps.png", (Rs, Cs, As), phi, z)
     return {"rows": rows, "points": summary, "n_points_packed": len(summary),
-            "n_points_skipped": len(groups) - len(usable)}
+            "n_points_skipped": n_too_few, "n_points_left_out": len(groups) - n_too_few - len(usable)}
 
 
 RCA_PACKING_JOB = JobSpec(name="experiments.rca_packing_sweep:RCA_PACKING_JOB", func=rca_packing_sweep, schema=RCAPackingConfig,
