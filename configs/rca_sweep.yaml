@@ -4,7 +4,7 @@
 # and 0.3 in A (0.4, 0.7, 1.0), C at the thesis step 0.1 (0.7 … 1.0); 1 realisation per point
 # instead of 10 (60 clones instead of 3,240); at most 100 GA generations instead of 500, so
 # targets that need many generations count as failures here. Everything else is the thesis GA.
-job: rca_sweep
+job: experiments.rca_sweep:RCA_SWEEP_JOB
 R: [0.2, 1.0, 0.2]       # first, last, step
 C: [0.7, 1.0, 0.1]
 A: [0.4, 1.0, 0.3]

@@ -49,7 +49,6 @@ BUILTIN_JOBS: dict[str, str] = {
     "packing": "granjax.packing.job:PACKING_JOB",
     "vae_train": "granjax.latent.jobs:VAE_TRAIN_JOB",
     "vae_latent_dim": "granjax.latent.jobs:VAE_LATENT_DIM_JOB",
-    "rca_sweep": "experiments.rca_sweep:RCA_SWEEP_JOB",
 }
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"

@@ -13,7 +13,7 @@ from granjax.shape import descriptors2d as d2
 
 from experiments.rca_sweep import RCASweepConfig, distances, grid_axis, sweep_targets
 
-TINY = {"job": "rca_sweep", "R": [0.6, 0.6, 0.1], "C": [0.95, 1.0, 0.05], "A": [0.6, 0.6, 0.1],
+TINY = {"job": "experiments.rca_sweep:RCA_SWEEP_JOB", "R": [0.6, 0.6, 0.1], "C": [0.95, 1.0, 0.05], "A": [0.6, 0.6, 0.1],
         "realisations": 1, "seed": 3, "max_generations": 4, "population": 8, "batch_size": 1}
 
 
