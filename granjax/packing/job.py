@@ -142,8 +142,9 @@ def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
 
 
 def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheckpoint | None:
-    from flax import serialization
+    import jax
     import jax.numpy as jnp
+    from flax import serialization
 
     path = run.checkpoint_dir / f"seed{k}.npz"
     if not path.exists():
@@ -152,17 +153,10 @@ def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheck
         flat = {key: z[key] for key in z.files}
     cap, ncap = int(flat.pop("__capacity")), int(flat.pop("__node_capacity"))
     restored = serialization.from_state_dict(like, _unflatten(flat))
-    restored = jax_tree_asarray(restored)
+    restored = jax.tree_util.tree_map(jnp.asarray, restored)
     contacts = restored.contacts.replace(node_capacity=ncap)
     return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
                             steps=jnp.asarray(restored.steps))
-
-
-def jax_tree_asarray(tree):
-    import jax
-    import jax.numpy as jnp
-
-    return jax.tree_util.tree_map(jnp.asarray, tree)
 
 
 def _flatten(d, prefix=""):
