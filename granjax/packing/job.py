@@ -167,7 +167,9 @@ def _flatten(d, prefix=""):
             if not v:
                 out[key + "/__empty"] = np.zeros(0)
             out.update(_flatten(v, key + "/"))
-        elif v is not None:
+        elif v is None:
+            out[key + "/__none"] = np.zeros(0)  # e.g. the empty bond slot of Contacts
+        else:
             out[key] = np.asarray(v)
     return out
 
@@ -179,7 +181,12 @@ def _unflatten(flat):
         node = out
         for p in parts[:-1]:
             node = node.setdefault(p, {})
-        if parts[-1] != "__empty":
+        if parts[-1] == "__none":
+            parent = out
+            for p in parts[:-2]:
+                parent = parent[p]
+            parent[parts[-2]] = None
+        elif parts[-1] != "__empty":
             node[parts[-1]] = v
     return out
 

@@ -99,3 +99,30 @@ def test_small_packing_settles_and_measures(tmp_path):
     arrays = np.load(run.path / "packing_seed0.npz")
     assert arrays["x"].shape == (40, 2) and np.all(arrays["normal_force"] > 0)
     assert (run.path / "plots/rve_study.png").exists()
+
+
+def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path):
+    # The packing job's on-disk checkpoint (npz of the pytree leaves, including the
+    # empty bond slot and the static capacities) must resume bit-identically.
+    import dataclasses
+
+    from granjax.io.results import RunFolder
+    from granjax.packing import job as J
+
+    cfg = J.PackingConfig(
+        shapes=(J.PackingShape("disk", {"radius": 0.8, "n_nodes": 32}, 8),),
+        setup=J.SetupConfig(per_row=4, spacing=3.0, box_width=12.0, box_height=None, speed=2.0,
+                            k_n=1e8, max_steps=400, checkpoint_every=200, chunk=100))
+    tpl = J._templates(cfg, "")
+    setup = J._setup(cfg, 2)
+    run = RunFolder(tmp_path)
+    run.checkpoint_dir.mkdir(parents=True)
+    full = pluviate(tpl, [8], seed=0, setup=setup)
+    saved = []
+    pluviate(tpl, [8], seed=0, setup=dataclasses.replace(setup, max_steps=200),
+             on_checkpoint=saved.append)
+    J._save_checkpoint(run, 0, saved[-1])
+    ck = J._load_checkpoint(run, 0, J._like(tpl, cfg, setup))
+    assert int(ck.steps) == 200 and ck.capacity == saved[-1].capacity
+    resumed = pluviate(tpl, [8], seed=0, setup=setup, resume=ck)
+    np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
