@@ -33,6 +33,8 @@ out like ``ft``; the same key matching can carry it over.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 import math
 from typing import Any
@@ -69,10 +71,15 @@ class Contacts:
     """[] int32 largest number of culled-in nodes seen since the build (> node_capacity: overflow)."""
     stale: jnp.ndarray
     """[] bool: a grain moved more than skin/2 since the build."""
+    n_walls_needed: jnp.ndarray
+    """[] int32 largest number of grain–wall pairs within reach seen since the build
+    (> wall_capacity: overflow)."""
     bond: Any = None
     """extension slot for per-pair bond state (D9); None: no bonds."""
     node_capacity: int = struct.field(pytree_node=False, default=1024)
     """size of the compacted node buffer of the narrow phase."""
+    wall_capacity: int = struct.field(pytree_node=False, default=64)
+    """size of the compacted grain–wall pair buffer of the wall phase."""
 
     @property
     def capacity(self) -> int:
@@ -80,7 +87,8 @@ class Contacts:
 
     @property
     def overflow(self):
-        return (self.n_pairs_needed > self.capacity) | (self.n_nodes_needed > self.node_capacity)
+        return ((self.n_pairs_needed > self.capacity) | (self.n_nodes_needed > self.node_capacity)
+                | (self.n_walls_needed > self.wall_capacity))
 
 
 @struct.dataclass
@@ -200,6 +208,19 @@ def carry_history(new_pairs, old_pairs, old_ft, n):
     return jnp.where(hit[:, None], old_ft[pos], 0.0)
 
 
+@functools.lru_cache(maxsize=64)
+def _neighbor_fns(box: tuple, cutoff: float, x64: bool):
+    """jax-md neighbour-list functions for a cell box and cutoff, cached: equal boxes give the
+    same function objects, so a compiled chunk that carries the list is reused across runs.
+    The dict holds the cell-list functions of each cell capacity (see `BroadPhase._allocate`)."""
+    from jax_md import partition, space
+
+    displacement, _ = space.free()
+    fns = partition.neighbor_list(displacement, jnp.asarray(box), cutoff, dr_threshold=0.0,
+                                  capacity_multiplier=1.5, format=partition.OrderedSparse)
+    return fns, jax.jit(fns.update), {}
+
+
 class BroadPhase:
     """Host-side owner of the jax-md neighbour list (free space, cell list, OrderedSparse).
 
@@ -208,23 +229,27 @@ class BroadPhase:
     cell-list box covers the grains (or ``domain`` = (lo, hi), e.g. the walls'
     box) plus a cutoff; grains leaving it trigger a reallocation (positions are
     wrapped by jax-md's cell hash, so nothing is missed in between).
+
+    ``device_rebuild`` is the same rebuild as a pure function of arrays, used
+    inside the driver's compiled chunk (no host round trip per rebuild); it
+    leaves the list unchanged and reports failure when anything would need a
+    reallocation (a full jax-md or pair buffer, a grain outside the cell box),
+    which the host then does with ``build``.
     """
 
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
-                 node_capacity: int | None = None, domain=None, verbose: bool = True):
-        from jax_md import partition, space
-
+                 node_capacity: int | None = None, wall_capacity: int | None = None,
+                 domain=None, verbose: bool = True):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
         self.templates = templates
         self.skin = float(skin)
         self.capacity = capacity
         self.node_capacity = node_capacity
+        self.wall_capacity = wall_capacity
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.radius)))
         self.cutoff = 2 * self.r_max + self.skin
-        self._displacement, _ = space.free()
-        self._partition = partition
         self._fns = None
         self._nbrs = None
         self._lo = None
@@ -234,32 +259,51 @@ class BroadPhase:
         self.reallocations = []
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity",))
         self._count_nodes = jax.jit(count_culled_nodes, static_argnames=("smooth_margin",))
+        self._count_walls = jax.jit(count_wall_candidates)
 
     def _allocate(self, x):
         lo = x.min(0) - self.cutoff
         hi = x.max(0) + self.cutoff
         if self.domain is not None:  # a known container: allocate once for all of it
-            lo = np.minimum(lo, self.domain[0] - self.cutoff)
-            hi = np.maximum(hi, self.domain[1] + self.cutoff)
+            lo = np.fmin(lo, self.domain[0] - self.cutoff)  # fmin: NaN = no bound on that axis
+            hi = np.fmax(hi, self.domain[1] + self.cutoff)
         box = hi - lo
         box = np.maximum(box, 3.5 * self.cutoff)
         self._lo, self._box = jnp.asarray(lo), jnp.asarray(box)
-        self._fns = self._partition.neighbor_list(
-            self._displacement, self._box, self.cutoff, dr_threshold=0.0,
-            capacity_multiplier=1.5, format=self._partition.OrderedSparse)
-        self._nbrs = self._fns.allocate(x - self._lo)
-        self._update = jax.jit(self._fns.update)
+        self._fns, self._update, cell_fns = _neighbor_fns(tuple(float(b) for b in box), self.cutoff,
+                                                  bool(jax.config.jax_enable_x64))
+        # Room for a dense packing from the start (a gas has few neighbours; growing the
+        # list later costs a retrace of the compiled chunk that carries it).
+        d = x.shape[1]
+        r_eq = float(np.mean(np.asarray(self.templates.radius)))
+        dense = 0.5 * x.shape[0] * 1.5 * (0.9 if d == 2 else 0.74) * (self.cutoff / r_eq) ** d
+        nbrs = self._fns.allocate(x - self._lo)
+        # jax-md makes new (equivalent) cell-list functions at every allocation; reuse the
+        # first ones of this box so equal-capacity lists are equal pytrees (no retrace).
+        key = nbrs.cell_list_capacity
+        nbrs = dataclasses.replace(nbrs, cell_list_fn=cell_fns.setdefault(key, nbrs.cell_list_fn))
+        if nbrs.max_occupancy < dense:  # (allocate's extra_capacity would also pad every cell)
+            # (a shifted reference position forces the update to rebuild at the new size)
+            nbrs = dataclasses.replace(nbrs, max_occupancy=int(math.ceil(dense)),
+                                       reference_position=nbrs.reference_position + self.cutoff)
+            nbrs = self._update(jnp.asarray(x) - self._lo, nbrs)
+        self._nbrs = nbrs
 
     def candidates(self, x):
         xs = np.asarray(x)
-        if self._fns is None or np.any(xs < np.asarray(self._lo)) or np.any(
-                xs >= np.asarray(self._lo + self._box)):
+        if self._fns is None:
             self._allocate(xs)
+            return self._nbrs.idx
+        if np.any(xs < np.asarray(self._lo)) or np.any(xs >= np.asarray(self._lo + self._box)):
+            old = self._nbrs.idx.shape[1]
+            self._allocate(xs)  # a new cell box (a compiled chunk that carries the list retraces)
+            self.reallocations.append(("cell box", old, self._nbrs.idx.shape[1]))
             return self._nbrs.idx
         nbrs = self._update(jnp.asarray(x) - self._lo, self._nbrs)
         if bool(nbrs.did_buffer_overflow):
             old = self._nbrs.idx.shape[1]
             self._allocate(xs)
+            self.reallocations.append(("neighbour list", old, self._nbrs.idx.shape[1]))
             if self.verbose:
                 print(f"[granjax.dem] jax-md neighbour list overflowed (capacity {old}); "
                       f"reallocated with capacity {self._nbrs.idx.shape[1]}")
@@ -269,6 +313,8 @@ class BroadPhase:
 
     def build(self, state, params, old: Contacts | None = None) -> Contacts:
         n = state.n_grains
+        if self.domain is None and params.walls.n_walls:
+            self.domain = wall_domain(params.walls)
         radius = self.templates.radius[state.template]
         cand = self.candidates(state.x)
         cap = self.capacity
@@ -297,12 +343,26 @@ class BroadPhase:
         if self.node_capacity is None:
             cnt = int(self._count_nodes(state, pairs, self.templates, smooth_margin=margin))
             self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
+        if self.wall_capacity is None:
+            # grain–wall pairs within reach now or after a skin's motion, with room to grow
+            cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
+            self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n * w, 64))
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),
                         n_nodes_needed=jnp.zeros((), jnp.int32), stale=jnp.zeros((), bool),
+                        n_walls_needed=jnp.zeros((), jnp.int32),
                         bond=None if old is None else old.bond,
-                        node_capacity=int(self.node_capacity))
+                        node_capacity=int(self.node_capacity),
+                        wall_capacity=int(min(self.wall_capacity, max(n * w, 1))))
+
+    def device_carry(self):
+        """(jax-md neighbour list, cell-box lower corner, upper corner): the chunk's rebuild state."""
+        return self._nbrs, self._lo, self._lo + self._box
+
+    def accept(self, nbrs) -> None:
+        """Adopt the neighbour list a compiled chunk ended with (after ``device_rebuild``)."""
+        self._nbrs = nbrs
 
     def grow_nodes(self, needed: int):
         new = int(math.ceil(1.5 * needed)) + 64
@@ -311,15 +371,92 @@ class BroadPhase:
         self.reallocations.append(("nodes", self.node_capacity, new))
         self.node_capacity = new
 
+    def grow_walls(self, needed: int):
+        new = int(math.ceil(1.5 * needed)) + 16
+        print(f"[granjax.dem] wall-phase buffer overflow: {needed} grain–wall pairs within reach, "
+              f"capacity {self.wall_capacity}; reallocating with capacity {new}")
+        self.reallocations.append(("walls", self.wall_capacity, new))
+        self.wall_capacity = new
+
+
+def wall_domain(walls):
+    """(lo, hi) [d] of the region the walls enclose along each axis (NaN where unbounded).
+
+    Axis-aligned planes bound their axis; a circle (2D) or an axis-aligned cylinder or
+    frustum (3D) with grains inside bounds the axes across it. Used as the cell box of
+    the neighbour list, so grains that spread inside their container never force a
+    reallocation.
+    """
+    kind, point = np.asarray(walls.kind), np.asarray(walls.point)
+    axis, inside = np.asarray(walls.axis), np.asarray(walls.inside)
+    rad = np.maximum(np.asarray(walls.radius), np.asarray(walls.radius_top))
+    d = point.shape[1]
+    lo, hi = np.full(d, -np.inf), np.full(d, np.inf)
+    for w in range(kind.shape[0]):
+        k = int(np.argmax(np.abs(axis[w])))
+        aligned = abs(abs(axis[w, k]) - 1.0) < 1e-12
+        if kind[w] == walls_mod.PLANE and aligned:
+            if axis[w, k] > 0:
+                lo[k] = max(lo[k], point[w, k])
+            else:
+                hi[k] = min(hi[k], point[w, k])
+        elif kind[w] != walls_mod.PLANE and inside[w] > 0 and (d == 2 or aligned):
+            across = [a for a in range(d) if d == 2 or a != k]
+            for a in across:
+                lo[a] = max(lo[a], point[w, a] - rad[w])
+                hi[a] = min(hi[a], point[w, a] + rad[w])
+    ok = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    return np.where(ok, lo, np.nan), np.where(ok, hi, np.nan)
+
+
+def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius):
+    """The contact-list rebuild of `BroadPhase.build` inside a compiled chunk (pure, jittable).
+
+    Returns (contacts, nbrs, ok). On ``ok`` the list is rebuilt at ``state.x``
+    with the tangential history carried over by (i, j) key; otherwise (the
+    jax-md buffer or the pair capacity would overflow, or an active grain left
+    the cell box) both are returned unchanged and the host must rebuild.
+    ``n_nodes_needed`` / ``n_walls_needed`` keep their maxima since the last
+    host build (a conservative overflow check).
+    """
+    x = state.x
+    n = x.shape[0]
+    inside = jnp.all(jnp.where(state.active[:, None], (x >= lo) & (x < hi), True))
+    nb = nbrs.update(x - lo)
+    cap = contacts.capacity
+    pairs, needed = _prune_pairs(x, state.active, radius, nb.idx, contacts.skin, capacity=cap)
+    ok = inside & (jnp.asarray(nb.did_buffer_overflow) == 0) & (needed <= cap)
+    ft = carry_history(pairs, contacts.pairs, contacts.ft, n)
+    new = contacts.replace(pairs=pairs, ft=ft, x_ref=x, n_pairs_needed=needed.astype(jnp.int32),
+                           stale=jnp.zeros((), bool))
+    pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(ok, u, v), a, b)
+    return pick(new, contacts), pick(nb, nbrs), ok
+
 
 # ------------------------------------------------------------------------------ narrow phase
+def _node_boxes(templates, margin):
+    """Body-frame box [T, 2, d] that holds each template's solid, grown by ``margin`` + h.
+
+    The node set's extent plus one grid spacing h: the interpolated zero contour
+    lies within O(h²/R) of the nodes, and a node's chord bulges by less than h.
+    """
+    big = jnp.asarray(np.finfo(np.float32).max, templates.nodes.dtype)
+    m = templates.node_mask[..., None]
+    lo = jnp.min(jnp.where(m, templates.nodes, big), axis=1)
+    hi = jnp.max(jnp.where(m, templates.nodes, -big), axis=1)
+    pad = (templates.spacing + margin)[:, None]
+    return jnp.stack([lo - pad, hi + pad], 1)
+
+
 def _query_nodes(state, pairs, templates, frames, margin):
     """Culling mask [P, 2, M] of the nodes of both directions (cheap, in the query's body frame).
 
     A node p of the query grain q can only be inside the host h if it lies within the
     host's bounding radius of h's centroid: |p − d|² < (r_h + margin)² with
-    d = R_qᵀ (x_h − x_q), one dot product per node; the full transforms are done
-    for the survivors only (after compaction).
+    d = R_qᵀ (x_h − x_q), one dot product per node; and inside the host's body-frame
+    box (`_node_boxes`): y = R_hᵀ R_q p + R_hᵀ (x_q − x_h), d² products per node,
+    which removes most of the nodes the bounding sphere keeps for elongated grains.
+    The full transforms are done for the survivors only (after compaction).
     """
     n = state.n_grains
     i, j = pairs[:, 0], pairs[:, 1]
@@ -330,11 +467,17 @@ def _query_nodes(state, pairs, templates, frames, margin):
     hgr = jnp.stack([jc, ic], 1)  # host grain
     tq, th = state.template[q], state.template[hgr]
     nodes, weight, nmask = _template_nodes(templates, tq)
-    dvec = jnp.einsum("pkba,pkb->pka", frames[q], state.x[hgr] - state.x[q])  # [P, 2, d]
+    fq, fh = frames[q], frames[hgr]
+    dvec = jnp.einsum("pkba,pkb->pka", fq, state.x[hgr] - state.x[q])  # [P, 2, d]
     reach = templates.radius[th] + margin
     lim = reach * reach - jnp.sum(dvec * dvec, -1)  # [P, 2]
     node_sq = jnp.sum(nodes * nodes, -1)
     mask = (node_sq - 2.0 * jnp.einsum("pkmd,pkd->pkm", nodes, dvec) < lim[..., None])
+    rel = jnp.einsum("pkba,pkbc->pkac", fh, fq)  # R_hᵀ R_q
+    off = jnp.einsum("pkba,pkb->pka", fh, state.x[q] - state.x[hgr])
+    y = jnp.einsum("pkac,pkmc->pkma", rel, nodes) + off[:, :, None, :]
+    box = _node_boxes(templates, margin)[th]  # [P, 2, 2, d]
+    mask = mask & jnp.all((y > box[:, :, None, 0]) & (y < box[:, :, None, 1]), -1)
     mask = mask & nmask & valid[:, None, None]
     return q, hgr, th, tq, weight, mask
 
@@ -429,48 +572,87 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
                         torque_j=tj, energy=energy, n_nodes=count)
 
 
-def wall_phase(state, templates, params) -> PairGeometry:
-    """Elastic normal contact of every grain with every wall, [N, W] (same traction law)."""
+def _wall_reach(state, templates, walls, margin):
+    """[N, W] bool: grain i's bounding sphere reaches wall w (centroid distance < r_i + margin).
+
+    Every wall's signed distance is 1-Lipschitz, so a node (within r_i of the
+    centroid) can only penetrate a wall whose centroid distance is below r_i.
+    """
+    s, _ = jax.vmap(lambda wall: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(state.x)
+                    )(walls)  # [W, N]
+    r = templates.radius[state.template]
+    return (s.T < (r + margin)[:, None]) & state.active[:, None]
+
+
+def count_wall_candidates(state, templates, walls, margin):
+    """Number of grain–wall pairs within reach (sizes the wall-phase buffer)."""
+    if walls.n_walls == 0:
+        return jnp.zeros((), jnp.int32)
+    return jnp.sum(_wall_reach(state, templates, walls, margin)).astype(jnp.int32)
+
+
+def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
+    """Elastic normal contact of every grain with every wall, [N, W] (same traction law).
+
+    Only grain–wall pairs within reach (`_wall_reach`) are evaluated: they are
+    compacted into a buffer of ``capacity`` pairs (order preserved), their
+    nodes tested against their wall, and the results scattered back to [N, W]
+    (zeros elsewhere). ``n_nodes`` holds the number of pairs within reach (>
+    ``capacity``: overflow, handled by the driver like the node buffer).
+    """
     wl = params.walls
     n, d = state.x.shape
     nw = wl.n_walls
+    margin = SOFT_MARGIN * params.smooth_eps
+    within = _wall_reach(state, templates, wl, margin)
+    needed = jnp.sum(within).astype(jnp.int32)
+    cap = max(min(int(capacity), n * nw), 1)
+    sel = jnp.nonzero(within.reshape(-1), size=cap, fill_value=n * nw)[0]
+    good = sel < n * nw
+    gi = jnp.where(good, sel // nw, 0)
+    wi = jnp.where(good, sel % nw, 0)
     frames = _frames(state)
-    nodes, weight, nmask = _template_nodes(templates, state.template)
-    xw = state.x[:, None, :] + jnp.einsum("nab,nmb->nma", frames, nodes)  # [N, M, d]
-    s, nrm = jax.vmap(lambda wall: jax.vmap(jax.vmap(lambda p: walls_mod.signed_distance(wall, p)))
-                      (xw))(wl)  # [W, N, M], [W, N, M, d]
-    s = jnp.moveaxis(s, 0, 1)
-    nrm = jnp.moveaxis(nrm, 0, 1)  # [N, W, M, d]
-    ok = (nmask & state.active[:, None])[:, None, :]
+    nodes, weight, nmask = _template_nodes(templates, state.template[gi])  # [K, M, d]
+    xw = state.x[gi][:, None, :] + jnp.einsum("kab,kmb->kma", frames[gi], nodes)  # [K, M, d]
+    wall_k = jax.tree_util.tree_map(lambda a: a[wi], wl)
+    s, nrm = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
+                      )(wall_k, xw)  # [K, M], [K, M, d]
+    ok = nmask & good[:, None]
     pen = jnp.where(ok, laws.penetration(s, params.smooth_eps), 0.0)
-    xwb = xw[:, None]
-    xc = state.x[:, None, None, :]
+    xc = state.x[gi][:, None, :]
     if params.law == "node":
         t, dtdp, e_dens = laws.traction(pen, params.k_n, params.hertz_exponent)
-        wgt = jnp.where(ok, weight[:, None, :], 0.0)
+        wgt = jnp.where(ok, weight, 0.0)
         on = (jax.nn.sigmoid(-s / params.smooth_eps) if params.smooth_eps > 0
               else (pen > 0).astype(pen.dtype))
         f = (t * wgt)[..., None] * nrm
-        c = xwb + 0.5 * pen[..., None] * nrm
-        f_el = f.sum(2)
+        c = xw + 0.5 * pen[..., None] * nrm
+        f_el = f.sum(1)
         fabs = laws.safe_sqrt(jnp.sum(f * f, -1))
-        fsum = fabs.sum(2)
-        point = (fabs[..., None] * c).sum(2) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
-        ti = cross(c - xc, f).sum(2)
-        k_eff = (dtdp * on * wgt).sum(2)
-        energy = (e_dens * wgt).sum(2)
-        delta = pen.max(2)
+        fsum = fabs.sum(1)
+        point = (fabs[..., None] * c).sum(1) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
+        ti = cross(c - xc, f).sum(1)
+        k_eff = (dtdp * on * wgt).sum(1)
+        energy = (e_dens * wgt).sum(1)
+        delta = pen.max(1)
     else:
-        k = jnp.argmax(pen, axis=2)  # [N, W]
-        delta = jnp.take_along_axis(pen, k[..., None], 2)[..., 0]
-        nk = jnp.take_along_axis(nrm, k[..., None, None], 2)[..., 0, :]
-        xk = jnp.take_along_axis(jnp.broadcast_to(xwb, nrm.shape), k[..., None, None], 2)[..., 0, :]
-        f_el = params.k_n * delta[..., None] * nk
-        point = xk + 0.5 * delta[..., None] * nk
-        ti = cross(point - state.x[:, None, :], f_el)
+        k = jnp.argmax(pen, axis=1)  # [K]
+        delta = jnp.take_along_axis(pen, k[:, None], 1)[:, 0]
+        nk = jnp.take_along_axis(nrm, k[:, None, None], 1)[:, 0, :]
+        xk = jnp.take_along_axis(xw, k[:, None, None], 1)[:, 0, :]
+        f_el = params.k_n * delta[:, None] * nk
+        point = xk + 0.5 * delta[:, None] * nk
+        ti = cross(point - state.x[gi], f_el)
         k_eff = jnp.where(delta > 0, params.k_n, 0.0)
         energy = 0.5 * params.k_n * delta * delta
-    del nw
-    return PairGeometry(f_el=f_el, k_eff=k_eff, delta=delta, point=point, torque_i=ti,
-                        torque_j=jnp.zeros_like(ti), energy=energy,
-                        n_nodes=jnp.zeros((), jnp.int32))
+    # scatter back to [N, W]; padding rows go to an extra row that is dropped
+    row = jnp.where(good, gi, n)
+
+    def back(v):
+        out = jnp.zeros((n + 1, nw) + v.shape[1:], v.dtype)
+        return out.at[row, wi].set(v)[:n]  # pairs are distinct; padding → row n
+
+    ti = back(ti)
+    return PairGeometry(f_el=back(f_el), k_eff=back(k_eff), delta=back(delta), point=back(point),
+                        torque_i=ti, torque_j=jnp.zeros_like(ti), energy=back(energy),
+                        n_nodes=needed)

@@ -31,7 +31,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from granjax.dem.contact import BroadPhase, Contacts
+from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
 from granjax.dem.step import _forces, critical_dt, refresh_forces, step
 
@@ -51,24 +51,40 @@ class RunInfo:
     redone_chunks: int = 0
     capacity: int = 0
     node_capacity: int = 0
+    wall_capacity: int = 0
     reallocations: list = field(default_factory=list)
     wall_time_s: float = 0.0
     broad_phase: BroadPhase | None = None
 
 
-def _chunk(state, contacts, templates, params, limit, n: int):
+def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
+    """Up to ``limit`` of ``n`` scanned steps; with ``rebuild`` = (nbrs, lo, hi) a stale list is
+    rebuilt in place (`contact.device_rebuild`), otherwise stepping stops when it goes stale."""
     TRACE_COUNT["chunk"] += 1
+    radius = templates.radius[state.template]
 
     def body(carry, _):
-        s, c, done = carry
-        ok = ~(c.stale | c.overflow) & (done < limit)
-        s, c = jax.lax.cond(ok, lambda sc: step(sc[0], sc[1], templates, params),
-                            lambda sc: sc, (s, c))
-        return (s, c, done + ok.astype(jnp.int32)), kinetic_energy(s, templates)
+        s, c, nb, done, blocked, rebuilt = carry
+        if rebuild is not None:
+            def attempt(a):
+                c2, nb2, ok = device_rebuild(a[0], a[1], a[2], rebuild[1], rebuild[2], radius)
+                return c2, nb2, ok
 
-    (state, contacts, done), ke = jax.lax.scan(body, (state, contacts, jnp.zeros((), jnp.int32)),
-                                               None, length=n)
-    return state, contacts, done, ke
+            want = c.stale & ~c.overflow & ~blocked & (done < limit)
+            c, nb, ok = jax.lax.cond(want, attempt, lambda a: (a[1], a[2], jnp.ones((), bool)),
+                                     (s, c, nb))
+            blocked = blocked | ~ok
+            rebuilt = rebuilt + (want & ok).astype(jnp.int32)
+        go = ~(c.stale | c.overflow) & (done < limit)
+        s, c = jax.lax.cond(go, lambda sc: step(sc[0], sc[1], templates, params),
+                            lambda sc: sc, (s, c))
+        return (s, c, nb, done + go.astype(jnp.int32), blocked, rebuilt), kinetic_energy(s, templates)
+
+    nb0 = None if rebuild is None else rebuild[0]
+    zero = jnp.zeros((), jnp.int32)
+    (state, contacts, nb, done, _, rebuilt), ke = jax.lax.scan(
+        body, (state, contacts, nb0, zero, jnp.zeros((), bool), zero), None, length=n)
+    return state, contacts, done, ke, nb, rebuilt
 
 
 _chunk_jit = jax.jit(_chunk, static_argnames=("n",))
@@ -162,7 +178,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         rest_checks: int = 1, max_steps: int = 10**6, progress: Callable | None = None,
         check_dt: bool = True, allow_unstable_dt: bool = False, overlap_tol: float = 0.05,
         check_overlap: bool = True, capacity: int | None = None,
-        node_capacity: int | None = None, verbose: bool = True):
+        node_capacity: int | None = None, wall_capacity: int | None = None,
+        verbose: bool = True):
     """Run to rest and/or for ``n_steps`` steps; returns (state, contacts, RunInfo).
 
     Args:
@@ -173,8 +190,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
       unbalanced_threshold: rest unbalanced-force ratio.
       progress: called after each chunk with a dict (steps, ke, unbalanced, rebuilds).
       check_dt / allow_unstable_dt: error (or warn) if dt exceeds `critical_dt`.
-      overlap_tol: allowed initial overlap / radius. capacity, node_capacity:
-      initial buffer sizes (default: sized from the first build).
+      overlap_tol: allowed initial overlap / radius. capacity, node_capacity,
+      wall_capacity: initial buffer sizes (default: sized from the first build).
     """
     t0 = time.perf_counter()
     check_inputs(state, templates, params, check_dt=check_dt, allow_unstable_dt=allow_unstable_dt)
@@ -188,7 +205,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         skin = 0.2 * r_mean
     if broad_phase is None:
         broad_phase = BroadPhase(templates, skin=skin, capacity=capacity,
-                                 node_capacity=node_capacity, verbose=verbose)
+                                 node_capacity=node_capacity, wall_capacity=wall_capacity,
+                                 verbose=verbose)
     contacts = broad_phase.build(state, params, old=contacts)
     state, _, cf = _evaluate_jit(state, contacts, templates, params)
     if check_overlap:
@@ -201,9 +219,16 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     consecutive = 0
     while info.steps < limit:
         n = min(chunk, limit - info.steps)
-        s1, c1, done, ke = _chunk_jit(state, contacts, templates, params, n, n=chunk)
+        s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
+                                                    broad_phase.device_carry(), n=chunk)
+        grown = False
         if bool(c1.n_nodes_needed > c1.node_capacity):
             broad_phase.grow_nodes(int(c1.n_nodes_needed))
+            grown = True
+        if bool(c1.n_walls_needed > c1.wall_capacity):
+            broad_phase.grow_walls(int(c1.n_walls_needed))
+            grown = True
+        if grown:  # redo the chunk from its start state with the larger buffers
             contacts = broad_phase.build(state, params, old=contacts)
             info.redone_chunks += 1
             continue
@@ -213,22 +238,27 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
             raise FloatingPointError(f"NaN/Inf in the state of grain {int(bad[0])} after step "
                                      f"{info.steps + done}")
         state, contacts = s1, c1
+        broad_phase.accept(nb1)
         info.steps += done
+        info.rebuilds += int(rebuilt)
         info.ke_history.extend(np.asarray(ke[:done]).tolist())
-        if bool(contacts.stale):
+        if bool(contacts.stale):  # a rebuild the chunk could not do (a buffer must grow)
             contacts = broad_phase.build(state, params, old=contacts)
             info.rebuilds += 1
         ke_now = float(kinetic_energy(state, templates))
         unb = None
         if until_rest:
-            unb = float(_evaluate_jit(state, contacts, templates, params)[1])
-            info.unbalanced_history.append(unb)
-            if ke_now < ke_threshold and unb < unbalanced_threshold:
-                consecutive += 1
-                if consecutive >= rest_checks:
-                    info.reached_rest = True
+            if ke_now < ke_threshold:  # the force evaluation only when rest is possible
+                unb = float(_evaluate_jit(state, contacts, templates, params)[1])
+                if unb < unbalanced_threshold:
+                    consecutive += 1
+                    if consecutive >= rest_checks:
+                        info.reached_rest = True
+                else:
+                    consecutive = 0
             else:
                 consecutive = 0
+            info.unbalanced_history.append(float("nan") if unb is None else unb)
         if progress is not None:
             progress({"steps": info.steps, "ke": ke_now, "unbalanced": unb,
                       "rebuilds": info.rebuilds, "capacity": contacts.capacity})
@@ -236,6 +266,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
             break
     info.capacity = contacts.capacity
     info.node_capacity = contacts.node_capacity
+    info.wall_capacity = contacts.wall_capacity
     info.reallocations = list(broad_phase.reallocations)
     info.wall_time_s = time.perf_counter() - t0
     return state, contacts, info

@@ -100,7 +100,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     # grain–wall
     nw = params.walls.n_walls
     if nw > 0:
-        wg = wall_phase(state, templates, params)
+        wg = wall_phase(state, templates, params, contacts.wall_capacity)
         vw = state.v[:, None, :] + omega_cross(
             w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
         m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
@@ -112,12 +112,14 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         torque = torque + t_w.sum(1)
         fn_grain = fn_grain + fnw.sum(1)
         e_wall = wg.energy.sum()
+        n_walls = wg.n_nodes
     else:
         wg = None
         f_w = jnp.zeros((n, 0, d), state.x.dtype)
         fnw = jnp.zeros((n, 0), state.x.dtype)
         wft = contacts.wall_ft
         e_wall = 0.0
+        n_walls = jnp.zeros((), jnp.int32)
 
     # body forces and damping
     force = force + m[:, None] * params.gravity + state.f_ext
@@ -137,7 +139,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
         elastic_energy=g.energy.sum() + e_wall)
-    return force, torque, ft, wft, g.n_nodes, out
+    return force, torque, ft, wft, (g.n_nodes, n_walls), out
 
 
 def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
@@ -172,13 +174,14 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    force, torque, ft, wft, n_nodes, _ = _forces(mid, contacts, templates, params, True)
+    force, torque, ft, wft, (n_nodes, n_walls), _ = _forces(mid, contacts, templates, params, True)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
     w1 = jnp.where(mob_w, w1, 0.0)
     moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
     contacts = contacts.replace(
         ft=ft, wall_ft=wft, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
+        n_walls_needed=jnp.maximum(contacts.n_walls_needed, n_walls),
         stale=contacts.stale | (moved > (0.5 * contacts.skin) ** 2))
     state = state.replace(x=x1, orientation=q1, v=v1, w=w1, force=force, torque=torque,
                           time=state.time + dt)

@@ -138,6 +138,7 @@ def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
     flat = _flatten(serialization.to_state_dict(ck))
     flat["__capacity"] = np.asarray(ck.capacity)
     flat["__node_capacity"] = np.asarray(ck.node_capacity)
+    flat["__wall_capacity"] = np.asarray(ck.wall_capacity)
     atomic_write(run.checkpoint_dir / f"seed{k}.npz", lambda f: np.savez(f, **flat))
 
 
@@ -152,10 +153,12 @@ def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheck
     with np.load(path) as z:
         flat = {key: z[key] for key in z.files}
     cap, ncap = int(flat.pop("__capacity")), int(flat.pop("__node_capacity"))
+    wcap = int(flat.pop("__wall_capacity"))
     restored = serialization.from_state_dict(like, _unflatten(flat))
     restored = jax.tree_util.tree_map(jnp.asarray, restored)
-    contacts = restored.contacts.replace(node_capacity=ncap)
+    contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap)
     return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
+                            wall_capacity=wcap,
                             steps=jnp.asarray(restored.steps))
 
 

@@ -130,6 +130,7 @@ class PluviationCheckpoint:
     """[] int, steps done."""
     capacity: int = struct.field(pytree_node=False, default=0)
     node_capacity: int = struct.field(pytree_node=False, default=0)
+    wall_capacity: int = struct.field(pytree_node=False, default=0)
 
 
 @dataclasses.dataclass
@@ -284,10 +285,16 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         n = int(np.sum(counts))
         capacity = (3 if setup.dim == 2 else 8) * n + 16
         node_capacity = 24 * capacity
+        # Grains along the walls of the settled packing: the floor and the two (3D: four)
+        # side walls up to the packing's height, ~one per grain diameter (×1.5 room).
+        r_min = float(np.min(np.asarray(templates.radius)[np.asarray(counts) > 0]))
+        per_wall = setup.box_width / (2 * r_min)
+        wall_capacity = int(1.5 * (per_wall ** (setup.dim - 1)) * (1 + 2 * (setup.dim - 1))) + 16
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
         capacity, node_capacity = resume.capacity, resume.node_capacity
+        wall_capacity = resume.wall_capacity or None
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
     skin = r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
@@ -296,7 +303,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     # only proposes candidates; the contact list each segment starts from is a
     # function of (state, previous list, capacities), as after a resume.
     broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
-                                 node_capacity=node_capacity, verbose=verbose)
+                                 node_capacity=node_capacity, wall_capacity=wall_capacity,
+                                 domain=(box[0], box[1]), verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
     ke_hist: list[float] = []
@@ -320,10 +328,12 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         ke_hist.extend(info.ke_history)
         reached = info.reached_rest
         capacity, node_capacity = int(contacts.capacity), int(contacts.node_capacity)
+        wall_capacity = int(contacts.wall_capacity)
         if on_checkpoint is not None:
             on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
                                                steps=jnp.asarray(steps), capacity=capacity,
-                                               node_capacity=node_capacity))
+                                               node_capacity=node_capacity,
+                                               wall_capacity=wall_capacity))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the median chunk time (chunks run the same code).
     compile_s = (chunk_times[0] - float(np.median(chunk_times[1:]))) if len(chunk_times) > 2 else float("nan")

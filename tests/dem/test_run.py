@@ -66,8 +66,9 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled):
     kinds = [r[0] for r in info.reallocations]
     assert "pairs" in kinds and "nodes" in kinds  # both overflows happened, loudly recorded
     assert info.redone_chunks >= 1
-    # One trace per (pair capacity, node capacity) combination: the initial one plus one
-    # per reallocation at most (static shapes; nothing else retraces).
+    # One trace per (pair capacity, node capacity, wall capacity, neighbour-list) combination:
+    # the initial one plus one per recorded reallocation at most (static shapes and the
+    # jax-md list's cell box; nothing else retraces).
     traces = run_mod.TRACE_COUNT["chunk"] - before
     assert 2 <= traces <= 1 + len(info.reallocations)
     # The recovered run is the same computation as one that never overflowed
