@@ -23,6 +23,6 @@ setup:
   box_height: 402.0
   max_steps: 400000
   checkpoint_every: 10000
-  skin: 2.0
+  skin: 0.5
 measure:
   rve_diameter: 50.0

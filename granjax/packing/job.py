@@ -74,7 +74,7 @@ class SetupConfig:
     checkpoint_every: int = param(_PLUV["checkpoint_every"], ge=1, help="steps between checkpoints")
     chunk: int = param(_PLUV["chunk"], ge=1, help="steps per compiled chunk")
     skin: float | None = param(None, gt=0, unit="m",
-                               help="neighbour-list skin (default: mean bounding radius)")
+                               help="neighbour-list skin (default: 0.35 × mean bounding radius)")
     ke_ratio: float = param(_PLUV["ke_ratio"], gt=0, help="rest kinetic-energy ratio")
     unbalanced: float = param(_PLUV["unbalanced"], gt=0, help="rest unbalanced-force ratio")
 

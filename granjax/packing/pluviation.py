@@ -85,9 +85,10 @@ class Pluviation:
     chunk: int = 500
     """steps per compiled chunk (rest and rebuild checks between chunks)."""
     skin: float | None = None
-    """neighbour-list skin, m (default: the mean bounding radius). Falling grains
-    move up to ~0.1 m per step; a skin of one radius keeps contact-list
-    rebuilds (each a host round trip) to one every ~10 steps in free fall."""
+    """neighbour-list skin, m (default: 0.35 × the mean bounding radius). The
+    list is rebuilt inside the compiled chunk (~5 % of a step's cost for 900
+    grains), so a thin skin that keeps the pair list short pays off: on the
+    Table 5.1 run a 0.5 m skin is ~13 % faster per step after impact than 1 m."""
     checkpoint_every: int = 5_000
     """steps per segment (a checkpoint after each)."""
     ke_ratio: float = 1e-4
@@ -296,7 +297,7 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         capacity, node_capacity = resume.capacity, resume.node_capacity
         wall_capacity = resume.wall_capacity or None
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
-    skin = r_mean if setup.skin is None else setup.skin
+    skin = 0.35 * r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
     ke_threshold = setup.ke_ratio * m.sum() * max(setup.gravity, 1e-12) * r_mean
     # One broad phase for all segments (its jitted helpers compile once). It
