@@ -65,7 +65,7 @@ def bench(dim: int, n: int, dtype: str, steps: int, nodes: int | None = None, re
         out = compiled(s, c, tmpl, p, steps)
         jax.block_until_ready(out)
         best = min(best, time.perf_counter() - t0)
-    s1, c1, done, _ = out
+    s1, c1, done, *_ = out
     assert int(done) == steps and not bool(c1.overflow)
     lookups = int(c1.n_nodes_needed)
     transforms = 2 * c.capacity * tmpl.max_nodes

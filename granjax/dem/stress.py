@@ -16,6 +16,7 @@ antisymmetric part is the grain's unbalanced contact moment / V_i, which is
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from granjax.dem.step import ContactForces
@@ -31,7 +32,8 @@ def grain_stress(state, forces: ContactForces, templates) -> jnp.ndarray:
     f = forces.force  # on i; −f on j, both at the contact point
     ti = jnp.where(valid, (forces.point - state.x[i])[:, :, None] * f[:, None, :], 0.0)
     tj = jnp.where(valid, (forces.point - state.x[j])[:, :, None] * (-f)[:, None, :], 0.0)
-    s = jnp.zeros((n, d, d), state.x.dtype).at[i].add(ti).at[j].add(tj)
+    s = (jax.ops.segment_sum(ti, i, num_segments=n, indices_are_sorted=True)
+         + jax.ops.segment_sum(tj, j, num_segments=n))
     if forces.wall_force.shape[1]:
         arm = forces.wall_point - state.x[:, None, :]
         s = s + jnp.sum(arm[..., :, None] * forces.wall_force[..., None, :], axis=1)

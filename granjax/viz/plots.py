@@ -104,8 +104,11 @@ def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, 
         ax.add_patch(Circle(np.asarray(centre, float), diameter / 2, fill=False, edgecolor="tab:blue",
                             linestyle="--", linewidth=1.5))
     if labels is not None:
+        # outside the axes, on the right (inside it would hide grains)
+        ax.figure.subplots_adjust(right=0.7)
         ax.legend(handles=[Patch(facecolor=palette[i], edgecolor=edgecolor, label=str(lab))
-                           for i, lab in enumerate(labels)], loc="best", fontsize="small")
+                           for i, lab in enumerate(labels)], loc="upper left",
+                  bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small")
     ax.set_aspect("equal")
     ax.autoscale_view()
     ax.set_xlabel("x (m)")

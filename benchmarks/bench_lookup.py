@@ -1,0 +1,177 @@
+"""Level-set lookups/s: granjax's interpolation against a tight compiled C loop (one core).
+
+Both evaluate the same bilinear Φ and ∇Φ of one 2D template grid at the same random
+body-frame points (float32 and float64), in one command:
+
+* ``C``: a plain ``-O3 -march=native`` loop (gcc, built here into a temp dir, called
+  through ctypes), one thread — the issue's reference (~6e8 lookups/s/core);
+* ``granjax lookup``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (what the
+  narrow phase runs per culled-in node);
+* ``granjax narrow phase``: lookups per second inside a full node-law force evaluation
+  (`contact.narrow_phase` on a dense 2D lattice of 900 disks), i.e. with the culling,
+  compaction, frame transforms and segment sums around each lookup.
+
+XLA may use both cores for the vmapped lookup; the C loop is single-threaded, so the
+ratio is per process, not per core (stated in the output).
+
+    python benchmarks/bench_lookup.py [--points 1048576]
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+C_SRC = r"""
+#include <math.h>
+#define DEF(T, NAME) \
+void NAME(const T* phi, int nx, int ny, T ox, T oy, T h, const T* y, long n, T* out) { \
+  for (long k = 0; k < n; ++k) { \
+    T ux = (y[2*k] - ox) / h, uy = (y[2*k+1] - oy) / h; \
+    T cx = ux < 0 ? 0 : (ux > nx - 1 ? nx - 1 : ux); \
+    T cy = uy < 0 ? 0 : (uy > ny - 1 ? ny - 1 : uy); \
+    int i = (int)cx; if (i > nx - 2) i = nx - 2; \
+    int j = (int)cy; if (j > ny - 2) j = ny - 2; \
+    T fx = cx - i, fy = cy - j; \
+    const T* p = phi + (long)i * ny + j; \
+    T p00 = p[0], p01 = p[1], p10 = p[ny], p11 = p[ny + 1]; \
+    T a = p00 + fx * (p10 - p00), b = p01 + fx * (p11 - p01); \
+    out[3*k] = a + fy * (b - a); \
+    out[3*k+1] = ((1 - fy) * (p10 - p00) + fy * (p11 - p01)) / h; \
+    out[3*k+2] = (b - a) / h; \
+  } \
+}
+DEF(float, lookup_f32)
+DEF(double, lookup_f64)
+"""
+
+
+def build_c(tmp):
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        raise SystemExit("bench_lookup needs a C compiler (gcc or cc) for the reference loop")
+    src = os.path.join(tmp, "lookup.c")
+    lib = os.path.join(tmp, "lookup.so")
+    with open(src, "w") as f:
+        f.write(C_SRC)
+    subprocess.run([cc, "-O3", "-march=native", "-shared", "-fPIC", src, "-o", lib, "-lm"],
+                   check=True)
+    return ctypes.CDLL(lib)
+
+
+def best_of(fn, repeat=5):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run(dtype: str, n_points: int, lib) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    import jax.numpy as jnp
+    from granjax.shape import disk
+
+    contact = importlib.import_module("granjax.dem.contact")
+    r = 1.0
+    tmpl = disk(r, n_nodes=100)
+    phi = np.ascontiguousarray(np.asarray(tmpl.phi[0]), dtype=dtype)
+    nx, ny = (int(v) for v in np.asarray(tmpl.grid_shape[0]))
+    ox, oy = (float(v) for v in np.asarray(tmpl.origin[0]))
+    h = float(tmpl.spacing[0])
+    rng = np.random.default_rng(0)
+    # points spread over the band a partner's culled-in nodes occupy (|y| ≲ r + skin)
+    y = rng.uniform(-1.1 * r, 1.1 * r, size=(n_points, 2)).astype(dtype)
+    out = np.empty((n_points, 3), dtype)
+    ct = ctypes.c_float if dtype == "float32" else ctypes.c_double
+    fn = lib.lookup_f32 if dtype == "float32" else lib.lookup_f64
+    ptr = lambda a: a.ctypes.data_as(ctypes.POINTER(ct))
+    call_c = lambda: fn(ptr(phi), nx, ny, ct(ox), ct(oy), ct(h), ptr(y), ctypes.c_long(n_points),
+                        ptr(out))
+    call_c()
+    t_c = best_of(call_c)
+
+    f = jax.jit(jax.vmap(lambda p: contact.phi_value_and_grad(tmpl, 0, p)))
+    yj = jnp.asarray(y)
+    t0 = time.perf_counter()
+    val, grad = jax.block_until_ready(f(yj))
+    t_compile = time.perf_counter() - t0
+    t_j = best_of(lambda: jax.block_until_ready(f(yj)))
+    # same numbers (the interpolant is the same): a check that both loops do the same work
+    tol = 1e-4 if dtype == "float32" else 1e-10
+    err = float(np.max(np.abs(np.asarray(val) - out[:, 0])))
+    gerr = float(np.max(np.abs(np.asarray(grad) - out[:, 1:])))
+    if err > tol or gerr > 1e3 * tol:
+        raise SystemExit(f"C and granjax lookups disagree: |ΔΦ| {err:.3g}, |Δ∇Φ| {gerr:.3g}")
+    return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,
+            "jax_per_s": n_points / t_j, "jax_compile_s": t_compile,
+            "ratio": (n_points / t_j) / (n_points / t_c), "max_dphi": err}
+
+
+def narrow(dtype: str, steps: int = 20) -> dict:
+    """Culled-in lookups per second inside full force evaluations (2D lattice, 900 disks)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    sys.path.insert(0, os.path.dirname(__file__))
+    from bench_dem import lattice
+    from granjax import dem
+    from granjax.shape import disk
+
+    contact = importlib.import_module("granjax.dem.contact")
+    r = 0.01
+    tmpl = disk(r, n_nodes=100)
+    x = lattice(2, 900, r)
+    s = dem.init_state(x, tmpl, orientation=np.random.default_rng(1).uniform(0, 6.3, 900))
+    p = dem.make_params(2, dt=1e-7, k_n=1e9, gravity=np.zeros(2))
+    c = dem.BroadPhase(tmpl, skin=0.2 * r, verbose=False).build(s, p)
+    f = jax.jit(contact.narrow_phase)
+    g = jax.block_until_ready(f(s, c, tmpl, p))
+    t = best_of(lambda: jax.block_until_ready(f(s, c, tmpl, p)))
+    used = int(g.n_nodes)
+    return {"dtype": dtype, "lookups_used": used, "buffer": c.node_capacity,
+            "used_per_s": used / t, "buffer_per_s": c.node_capacity / t, "ms": 1e3 * t}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=1 << 20)
+    ap.add_argument("--dtype", choices=("float32", "float64"))
+    ap.add_argument("--what", choices=("lookup", "narrow"), default="lookup")
+    a = ap.parse_args()
+    if a.dtype:  # one configuration in this process (x64 is a process-wide switch)
+        if a.what == "lookup":
+            with tempfile.TemporaryDirectory() as tmp:
+                r = run(a.dtype, a.points, build_c(tmp))
+            print(f"lookup {r['dtype']}: C loop {r['c_per_s']:.3g}/s (1 thread), granjax "
+                  f"{r['jax_per_s']:.3g}/s (compile {r['jax_compile_s']:.2f} s), granjax / C = "
+                  f"{r['ratio']:.2f}  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
+        else:
+            r = narrow(a.dtype)
+            print(f"narrow phase {r['dtype']}: {r['ms']:.2f} ms per evaluation, "
+                  f"{r['lookups_used']} culled-in lookups ({r['used_per_s']:.3g}/s), buffer "
+                  f"{r['buffer']} ({r['buffer_per_s']:.3g} slots/s)", flush=True)
+        return
+    import jax
+
+    print(f"device: {jax.devices()[0]}, {os.cpu_count()} CPU cores", flush=True)
+    for what in ("lookup", "narrow"):
+        for dt in ("float32", "float64"):
+            subprocess.run([sys.executable, __file__, "--dtype", dt, "--what", what,
+                            "--points", str(a.points)], check=True)
+
+
+if __name__ == "__main__":
+    main()
