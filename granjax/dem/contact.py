@@ -273,16 +273,21 @@ class BroadPhase:
         self._fns, self._update, cell_fns = _neighbor_fns(tuple(float(b) for b in box), self.cutoff,
                                                   bool(jax.config.jax_enable_x64))
         # Room for a dense packing from the start (a gas has few neighbours; growing the
-        # list later costs a retrace of the compiled chunk that carries it).
+        # list later costs a retrace of the compiled chunk that carries it): cells of side
+        # `cutoff` hold up to φ·cutoff^d / V_min grains; the list holds ~½ N φ (cutoff/r̄)^d
+        # pairs (×1.5 for both).
         d = x.shape[1]
-        r_eq = float(np.mean(np.asarray(self.templates.radius)))
-        dense = 0.5 * x.shape[0] * 1.5 * (0.9 if d == 2 else 0.74) * (self.cutoff / r_eq) ** d
-        nbrs = self._fns.allocate(x - self._lo)
+        radius = np.asarray(self.templates.radius)
+        phi_max = 0.9 if d == 2 else 0.74
+        v_min = float(np.min(np.asarray(self.templates.volume)))
+        per_cell = int(math.ceil(1.5 * phi_max * self.cutoff ** d / v_min))
+        dense = 0.5 * x.shape[0] * 1.5 * phi_max * (self.cutoff / float(np.mean(radius))) ** d
+        nbrs = self._fns.allocate(x - self._lo, extra_capacity=per_cell)
         # jax-md makes new (equivalent) cell-list functions at every allocation; reuse the
         # first ones of this box so equal-capacity lists are equal pytrees (no retrace).
         key = nbrs.cell_list_capacity
         nbrs = dataclasses.replace(nbrs, cell_list_fn=cell_fns.setdefault(key, nbrs.cell_list_fn))
-        if nbrs.max_occupancy < dense:  # (allocate's extra_capacity would also pad every cell)
+        if nbrs.max_occupancy < dense:  # (extra_capacity pads cells and list alike, so not here)
             # (a shifted reference position forces the update to rebuild at the new size)
             nbrs = dataclasses.replace(nbrs, max_occupancy=int(math.ceil(dense)),
                                        reference_position=nbrs.reference_position + self.cutoff)

@@ -100,11 +100,12 @@ def unbalanced_force_ratio(state: State, contacts: Contacts, templates, params: 
 
 
 def _evaluate(state: State, contacts: Contacts, templates, params: Params):
-    """(state with refreshed force/torque, unbalanced-force ratio, ContactForces): one compile."""
+    """(state with refreshed force/torque, unbalanced-force ratio, ContactForces, (nodes, wall
+    pairs) needed by the narrow / wall phase): one compile."""
     state = refresh_forces(state, contacts, templates, params)
     p0 = params.replace(global_damping=jnp.zeros_like(params.global_damping),
                         local_damping=jnp.zeros_like(params.local_damping))
-    force, _, _, _, _, cf = _forces(state, contacts, templates, p0, increment=False)
+    force, _, _, _, needed, cf = _forces(state, contacts, templates, p0, increment=False)
     mobile = state.active & ~state.fixed
     net = jnp.sqrt(jnp.sum(force**2, -1))
     mean_net = jnp.sum(jnp.where(mobile, net, 0.0)) / jnp.maximum(jnp.sum(mobile), 1)
@@ -114,7 +115,7 @@ def _evaluate(state: State, contacts: Contacts, templates, params: Params):
     mean_c = (jnp.sum(jnp.where(cf.touching, fc, 0.0))
               + jnp.sum(jnp.where(cf.wall_touching, fw, 0.0))) / jnp.maximum(n_c, 1)
     ratio = jnp.where(mean_c > 0, mean_net / jnp.where(mean_c > 0, mean_c, 1.0), jnp.inf)
-    return state, ratio, cf
+    return state, ratio, cf, needed
 
 
 _evaluate_jit = jax.jit(_evaluate)
@@ -208,7 +209,17 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
                                  verbose=verbose)
     contacts = broad_phase.build(state, params, old=contacts)
-    state, _, cf = _evaluate_jit(state, contacts, templates, params)
+    while True:  # the first evaluation must fit the buffers too (forces, overlap check)
+        s0, _, cf, (n_nodes, n_walls) = _evaluate_jit(state, contacts, templates, params)
+        grow = int(n_nodes) > contacts.node_capacity or int(n_walls) > contacts.wall_capacity
+        if not grow:
+            break
+        if int(n_nodes) > contacts.node_capacity:
+            broad_phase.grow_nodes(int(n_nodes))
+        if int(n_walls) > contacts.wall_capacity:
+            broad_phase.grow_walls(int(n_walls))
+        contacts = broad_phase.build(state, params, old=contacts)
+    state = s0
     if check_overlap:
         check_overlaps(state, cf, templates, overlap_tol)
     if ke_threshold is None:

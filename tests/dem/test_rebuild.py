@@ -1,0 +1,122 @@
+"""The contact-list rebuild inside the compiled chunk and the compacted wall phase."""
+
+import importlib
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+
+from granjax import dem
+from granjax.dem import walls
+from granjax.shape import disk
+from granjax.shape.library import ellipse
+
+contact = importlib.import_module("granjax.dem.contact")
+run_mod = importlib.import_module("granjax.dem.run")
+R = 0.01
+
+
+def _gas(n_side=5, seed=0, speed=0.05):
+    rng = np.random.default_rng(seed)
+    tmpl = ellipse(1.4 * R, 0.7 * R, n_nodes=48)
+    g = np.arange(n_side) * 3.2 * R
+    x = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    s = dem.init_state(x, tmpl, orientation=rng.uniform(0, 2 * np.pi, len(x)),
+                       v=rng.normal(scale=speed, size=(len(x), 2)))
+    p = dem.make_params(2, dt=2e-5, k_n=1e8, mu=0.5, e_n=0.5, e_t=0.5, gravity=[0, -9.81],
+                        walls=walls.box([-2 * R, -2 * R], [16 * R, 16 * R]))
+    return s, tmpl, p
+
+
+def test_device_rebuild_equals_host_build_and_carries_history():
+    s, tmpl, p = _gas()
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c0 = bp.build(s, p)
+    # Give every listed pair a distinct tangential history, then move the grains.
+    n = s.n_grains
+    valid = np.asarray(c0.pairs[:, 0]) < n
+    ft = jnp.where(jnp.asarray(valid)[:, None],
+                   jnp.arange(c0.capacity, dtype=s.x.dtype)[:, None] * jnp.ones((1, 2)), 0.0)
+    c0 = c0.replace(ft=ft)
+    rng = np.random.default_rng(3)
+    s1 = s.replace(x=s.x + jnp.asarray(rng.normal(scale=0.4 * R, size=s.x.shape)))
+    nb, lo, hi = bp.device_carry()
+    radius = tmpl.radius[s1.template]
+    dev, nb1, ok = jax.jit(contact.device_rebuild)(s1, c0, nb, lo, hi, radius)
+    host = bp.build(s1, p, old=c0)
+    assert bool(ok)
+    np.testing.assert_array_equal(np.asarray(dev.pairs), np.asarray(host.pairs))
+    np.testing.assert_array_equal(np.asarray(dev.ft), np.asarray(host.ft))  # same key matching
+    np.testing.assert_array_equal(np.asarray(dev.x_ref), np.asarray(s1.x))
+    assert int(dev.n_pairs_needed) == int(host.n_pairs_needed) and not bool(dev.stale)
+    # Pairs kept across the rebuild kept their history; new pairs start at zero.
+    old = {tuple(k): float(f[0]) for k, f in zip(np.asarray(c0.pairs), np.asarray(ft)) if k[0] < n}
+    for k, f in zip(np.asarray(dev.pairs), np.asarray(dev.ft)):
+        if k[0] < n:
+            assert f[0] == old.get(tuple(k), 0.0)
+
+
+def test_device_rebuild_refuses_when_a_buffer_must_grow():
+    s, tmpl, p = _gas()
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c0 = bp.build(s, p)
+    # Squeeze the grains together: more pairs than the list's capacity.
+    s1 = s.replace(x=0.5 * s.x)
+    nb, lo, hi = bp.device_carry()
+    dev, _, ok = jax.jit(contact.device_rebuild)(s1, c0.replace(stale=jnp.ones((), bool)), nb,
+                                                 lo, hi, tmpl.radius[s1.template])
+    assert not bool(ok)
+    np.testing.assert_array_equal(np.asarray(dev.pairs), np.asarray(c0.pairs))  # untouched
+    assert bool(dev.stale)  # still stale: the host must rebuild (and reallocate)
+
+
+def test_in_chunk_rebuilds_reproduce_the_host_rebuild_path():
+    # The same 600 steps once with rebuilds inside the chunk and once stopping at every
+    # stale list for a host rebuild: identical pair lists at every step → identical states
+    # (deterministic reductions), to round-off. Speeds ~0.5 m/s: several skins in 12 ms.
+    s, tmpl, p = _gas(speed=0.5)
+    bp = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)
+    c = bp.build(s, p)
+    s = jax.jit(dem.refresh_forces)(s, c, tmpl, p)
+    s_dev, c_dev, done, _, _, rebuilt = run_mod._chunk_jit(s, c, tmpl, p, 600,
+                                                           bp.device_carry(), n=600)
+    assert int(done) == 600 and int(rebuilt) >= 3  # the gas moved several skins
+    bp2 = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)
+    c2 = bp2.build(s, p)
+    s2, steps, host_rebuilds = s, 0, 0
+    while steps < 600:
+        s2, c2, k, *_ = run_mod._chunk_jit(s2, c2, tmpl, p, 600 - steps, None, n=600)
+        steps += int(k)
+        if bool(c2.stale):
+            c2 = bp2.build(s2, p, old=c2)
+            host_rebuilds += 1
+    assert host_rebuilds == int(rebuilt)
+    np.testing.assert_allclose(np.asarray(s_dev.x), np.asarray(s2.x), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s_dev.v), np.asarray(s2.v), rtol=0, atol=1e-9)
+
+
+def test_wall_phase_evaluates_only_pairs_within_reach_and_overflows_loudly():
+    tmpl = disk(R, n_nodes=64)
+    # grain 0 presses the floor, grain 1 touches nothing, grain 2 is in a corner (2 walls)
+    x = [[5 * R, 0.99 * R], [5 * R, 5 * R], [0.995 * R, 0.995 * R]]
+    s = dem.init_state(x, tmpl)
+    box = walls.box([0, 0], [10 * R, 10 * R])
+    p = dem.make_params(2, dt=1e-6, k_n=1e8, gravity=[0, 0], walls=box)
+    assert int(contact.count_wall_candidates(s, tmpl, box, 0.0)) == 3
+    full = contact.wall_phase(s, tmpl, p, 3 * 4)  # room for every (grain, wall) pair
+    tight = contact.wall_phase(s, tmpl, p, 3)  # exactly the pairs within reach
+    assert int(tight.n_nodes) == 3
+    for a, b in ((full.f_el, tight.f_el), (full.torque_i, tight.torque_i),
+                 (full.delta, tight.delta), (full.energy, tight.energy)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    f = np.asarray(tight.f_el)
+    assert f[0, 2, 1] > 0 and np.all(f[1] == 0)  # floor pushes grain 0 up; grain 1 free
+    assert f[2, 0, 0] > 0 and f[2, 2, 1] > 0  # corner grain: left wall and floor
+    # Too small a buffer: the run reports it, reallocates, and ends like a roomy run.
+    out_small = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=1,
+                        verbose=False)
+    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=12,
+                      verbose=False)
+    assert ("walls", 1, 21) in out_small[2].reallocations  # ceil(1.5 × 3) + 16 slots
+    np.testing.assert_allclose(np.asarray(out_small[0].x), np.asarray(out_big[0].x),
+                               rtol=0, atol=1e-15)
