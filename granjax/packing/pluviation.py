@@ -336,8 +336,9 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
                                                node_capacity=node_capacity,
                                                wall_capacity=wall_capacity))
     # Compile time is not separable inside the driver; estimate it as the first
-    # chunk's time minus the median chunk time (chunks run the same code).
-    compile_s = (chunk_times[0] - float(np.median(chunk_times[1:]))) if len(chunk_times) > 2 else float("nan")
+    # chunk's time minus the second's (same code, similar physics: both in free fall);
+    # ≈ 0 when the chunk was already compiled (a later seed of the same job).
+    compile_s = max(0.0, chunk_times[0] - chunk_times[1]) if len(chunk_times) > 1 else float("nan")
     forces = dem.contact_forces(state, contacts, templates, params)
     return Packing(state=state, contacts=contacts, templates=templates, params=params, box=box,
                    steps=steps, reached_rest=reached, wall_time_s=time.perf_counter() - t0,
