@@ -127,7 +127,6 @@ def _gj_case(case: dict) -> dict:
     tm = ys.template(sc)
     pr = ys.params(sc, law)
     m_nodes = int(tm.max_nodes)
-    n_walls = int(pr.walls.n_walls)
     cf_jit = jax.jit(dem.contact_forces)
     out = dict(code="granjax", law=law, dtype=case["dtype"], shape=sc.shape["kind"], N=n,
                mode=case["mode"], nodes_per_grain=m_nodes, file=os.path.basename(case["file"]),
@@ -204,16 +203,19 @@ def _gj_case(case: dict) -> dict:
     out["final"] = measure(final_state, final_c)
     pf = ys.packing_fraction(sc, np.asarray(final_state.x), np.asarray(final_state.orientation))
     out["final"]["phi"] = pf["phi"]
-    # Work per step: every pair slot maps the M nodes of both grains (padded rows included),
-    # every grain maps its M nodes once for the W walls; the compacted buffer of node_capacity
-    # nodes is interpolated (trilinear value + gradient), of which n_nodes_needed are real.
+    # Work per step: every pair slot tests the M nodes of both grains against the partner's
+    # bounding sphere and box (padded rows included); the compacted buffer of node_capacity
+    # nodes is interpolated (trilinear value + gradient), of which n_nodes_needed are real;
+    # the wall_capacity grain–wall pairs within reach map their M nodes.
     cap = int(final_c.capacity)
+    wcap = int(final_c.wall_capacity)
     out.update(pair_capacity=cap, pairs_in_list=int(final_c.n_pairs_needed),
                node_capacity=int(final_c.node_capacity),
-               nodes_in_contact_range=int(final_c.n_nodes_needed))
-    out["node_transforms_per_step"] = 2 * m_nodes * cap + n * m_nodes
+               nodes_in_contact_range=int(final_c.n_nodes_needed), wall_capacity=wcap,
+               wall_pairs_in_reach=int(final_c.n_walls_needed))
+    out["node_transforms_per_step"] = 2 * m_nodes * cap + wcap * m_nodes
     out["node_transforms_per_s"] = out["node_transforms_per_step"] / tps
-    out["node_lookups_per_s"] = (out["node_capacity"] + n * m_nodes * n_walls) / tps
+    out["node_lookups_per_s"] = (out["node_capacity"] + wcap * m_nodes) / tps
     out["reallocations"] = [list(r) for r in bp.reallocations]
     out["cpu_over_wall"] = out["cpu_s"] / max(out["wall_s"], 1e-12)
     out["device"] = str(jax.devices()[0])
