@@ -130,28 +130,32 @@ def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path):
 
 @pytest.mark.slow
 def test_3d_box_deposition_settles_on_the_floor_and_measures():
-    # 3D counterpart of §5.2 (SPEC P1, "the same for 3D"): 18 spheres rain from a 3 × 3 × 2
+    # 3D counterpart of §5.2 (SPEC P1, "the same for 3D"): 48 spheres rain from a 4 × 4 × 3
     # gas grid into a box and settle; the floor then carries the weight, and φ of the
     # packing's central sub-volume is a set-Voronoi ratio below the densest sphere packing.
     from granjax.dem import walls as W
 
     r = 1.0
     tpl = gs.sphere(r, n_nodes=200)
-    setup = Pluviation(dim=3, spacing=2.5, per_row=3, box_width=7.5, box_height=None,
+    setup = Pluviation(dim=3, spacing=2.5, per_row=4, box_width=10.0, box_height=None,
                        speed=1.0, k_n=1e8, local_damping=0.3, max_steps=30000,
                        checkpoint_every=30000, chunk=500)
-    pk = pluviate(tpl, [18], seed=2, setup=setup)
+    pk = pluviate(tpl, [48], seed=2, setup=setup)
     assert pk.reached_rest
-    weight = 18 * float(tpl.mass[0]) * 9.81
+    weight = 48 * float(tpl.mass[0]) * 9.81
     wall_f = np.asarray(pk.forces.wall_force)  # [N, W, 3]
     floor = int(np.argmax(np.asarray(pk.params.walls.axis)[:, 2]))  # the wall with normal +z
     assert np.asarray(pk.params.walls.axis)[floor, 2] == 1.0 and W.PLANE == 0
     up = wall_f[..., 2].sum()
     # At rest the unbalanced-force ratio is < 0.01: the walls carry the weight to ~1 %
-    # (3 % allowed for the residual net forces of 18 grains).
+    # (3 % allowed for the residual net forces of 48 grains).
     assert abs(up - weight) < 0.03 * weight
     assert wall_f[:, floor, 2].sum() > 0.5 * weight  # most of it on the floor
     out = pk.measure(rve_diameter=6.0)
-    # A set-Voronoi φ is a ratio of a grain volume to a cell volume: in (0, π/(3√2)].
+    # Only grains whose set-Voronoi cell is closed by neighbours count (the others reach a
+    # wall or the open top): in this small box, the middle of the middle layer.
+    assert out["n_phi"] >= 1 and out["n_phi"] + out["n_phi_excluded"] == out["n_rve"]
+    # φ is a grain volume over its cell volume: in (0, π/(3√2)], the densest sphere packing.
     assert 0.0 < out["phi"] <= np.pi / (3 * np.sqrt(2)) + 1e-9
-    assert out["n_phi"] >= 1 and out["Z"] >= 0
+    # Settled spheres in a box touch several neighbours (mechanically stable: Z > 2).
+    assert out["Z"] > 2.0
