@@ -438,29 +438,15 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius):
 
 
 # ------------------------------------------------------------------------------ narrow phase
-def _node_boxes(templates, margin):
-    """Body-frame box [T, 2, d] that holds each template's solid, grown by ``margin`` + h.
-
-    The node set's extent plus one grid spacing h: the interpolated zero contour
-    lies within O(h²/R) of the nodes, and a node's chord bulges by less than h.
-    """
-    big = jnp.asarray(np.finfo(np.float32).max, templates.nodes.dtype)
-    m = templates.node_mask[..., None]
-    lo = jnp.min(jnp.where(m, templates.nodes, big), axis=1)
-    hi = jnp.max(jnp.where(m, templates.nodes, -big), axis=1)
-    pad = (templates.spacing + margin)[:, None]
-    return jnp.stack([lo - pad, hi + pad], 1)
-
-
 def _query_nodes(state, pairs, templates, frames, margin):
     """Culling mask [P, 2, M] of the nodes of both directions (cheap, in the query's body frame).
 
     A node p of the query grain q can only be inside the host h if it lies within the
     host's bounding radius of h's centroid: |p − d|² < (r_h + margin)² with
-    d = R_qᵀ (x_h − x_q), one dot product per node; and inside the host's body-frame
-    box (`_node_boxes`): y = R_hᵀ R_q p + R_hᵀ (x_q − x_h), d² products per node,
-    which removes most of the nodes the bounding sphere keeps for elongated grains.
-    The full transforms are done for the survivors only (after compaction).
+    d = R_qᵀ (x_h − x_q), one dot product per node; the full transforms are done for
+    the survivors only (after compaction). (A second test against the host's body-frame
+    box, d² products per node, was tried and removed: with the node buffer's size fixed
+    it made the step 1.6× slower in 2D and 2.4× in 3D; docs/benchmarks.md.)
     """
     n = state.n_grains
     i, j = pairs[:, 0], pairs[:, 1]
@@ -471,17 +457,11 @@ def _query_nodes(state, pairs, templates, frames, margin):
     hgr = jnp.stack([jc, ic], 1)  # host grain
     tq, th = state.template[q], state.template[hgr]
     nodes, weight, nmask = _template_nodes(templates, tq)
-    fq, fh = frames[q], frames[hgr]
-    dvec = jnp.einsum("pkba,pkb->pka", fq, state.x[hgr] - state.x[q])  # [P, 2, d]
+    dvec = jnp.einsum("pkba,pkb->pka", frames[q], state.x[hgr] - state.x[q])  # [P, 2, d]
     reach = templates.radius[th] + margin
     lim = reach * reach - jnp.sum(dvec * dvec, -1)  # [P, 2]
     node_sq = jnp.sum(nodes * nodes, -1)
     mask = (node_sq - 2.0 * jnp.einsum("pkmd,pkd->pkm", nodes, dvec) < lim[..., None])
-    rel = jnp.einsum("pkba,pkbc->pkac", fh, fq)  # R_hᵀ R_q
-    off = jnp.einsum("pkba,pkb->pka", fh, state.x[q] - state.x[hgr])
-    y = jnp.einsum("pkac,pkmc->pkma", rel, nodes) + off[:, :, None, :]
-    box = _node_boxes(templates, margin)[th]  # [P, 2, 2, d]
-    mask = mask & jnp.all((y > box[:, :, None, 0]) & (y < box[:, :, None, 1]), -1)
     mask = mask & nmask & valid[:, None, None]
     return q, hgr, th, tq, weight, mask
 
