@@ -66,13 +66,10 @@ def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
     def body(carry, _):
         s, c, nb, done, blocked, rebuilt = carry
         if rebuild is not None:
-            def attempt(a):
-                c2, nb2, ok = device_rebuild(a[0], a[1], a[2], rebuild[1], rebuild[2], radius)
-                return c2, nb2, ok
-
             want = c.stale & ~c.overflow & ~blocked & (done < limit)
-            c, nb, ok = jax.lax.cond(want, attempt, lambda a: (a[1], a[2], jnp.ones((), bool)),
-                                     (s, c, nb))
+            c, nb, ok = jax.lax.cond(
+                want, lambda a: device_rebuild(*a, rebuild[1], rebuild[2], radius),
+                lambda a: (a[1], a[2], jnp.ones((), bool)), (s, c, nb))
             blocked = blocked | ~ok
             rebuilt = rebuilt + (want & ok).astype(jnp.int32)
         go = ~(c.stale | c.overflow) & (done < limit)
@@ -151,6 +148,18 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
             warnings.warn(msg, RuntimeWarning)
 
 
+def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls) -> bool:
+    """Grow the narrow-phase node / wall-pair buffers that ``n_nodes`` / ``n_walls`` overflow."""
+    grown = False
+    if int(n_nodes) > contacts.node_capacity:
+        broad_phase.grow_nodes(int(n_nodes))
+        grown = True
+    if int(n_walls) > contacts.wall_capacity:
+        broad_phase.grow_walls(int(n_walls))
+        grown = True
+    return grown
+
+
 def check_overlaps(state: State, cf, templates, tol: float):
     """ValueError if an initial grain–grain or grain–wall overlap exceeds tol × the smaller radius."""
     r = np.asarray(templates.radius)[np.asarray(state.template)]
@@ -211,13 +220,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     contacts = broad_phase.build(state, params, old=contacts)
     while True:  # the first evaluation must fit the buffers too (forces, overlap check)
         s0, _, cf, (n_nodes, n_walls) = _evaluate_jit(state, contacts, templates, params)
-        grow = int(n_nodes) > contacts.node_capacity or int(n_walls) > contacts.wall_capacity
-        if not grow:
+        if not _grow_buffers(broad_phase, contacts, n_nodes, n_walls):
             break
-        if int(n_nodes) > contacts.node_capacity:
-            broad_phase.grow_nodes(int(n_nodes))
-        if int(n_walls) > contacts.wall_capacity:
-            broad_phase.grow_walls(int(n_walls))
         contacts = broad_phase.build(state, params, old=contacts)
     state = s0
     if check_overlap:
@@ -232,14 +236,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         n = min(chunk, limit - info.steps)
         s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
                                                     broad_phase.device_carry(), n=chunk)
-        grown = False
-        if bool(c1.n_nodes_needed > c1.node_capacity):
-            broad_phase.grow_nodes(int(c1.n_nodes_needed))
-            grown = True
-        if bool(c1.n_walls_needed > c1.wall_capacity):
-            broad_phase.grow_walls(int(c1.n_walls_needed))
-            grown = True
-        if grown:  # redo the chunk from its start state with the larger buffers
+        if _grow_buffers(broad_phase, c1, c1.n_nodes_needed, c1.n_walls_needed):
+            # redo the chunk from its start state with the larger buffers
             contacts = broad_phase.build(state, params, old=contacts)
             info.redone_chunks += 1
             continue

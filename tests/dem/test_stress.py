@@ -46,9 +46,8 @@ def test_disk_squeezed_between_plates_matches_continuum_stress():
 
 def test_sphere_pressed_by_six_plates_is_isotropic_and_balanced():
     # Six plates at distance R − δ from the centre: by the cube's symmetry the continuum
-    # stress is −p I; the pair contact sum also gives action–reaction between two
-    # touching grains: the per-grain tensors of an isolated pair are balanced (the
-    # antisymmetric part, the unbalanced moment / V, vanishes for central forces).
+    # stress is −p I, with no antisymmetric part (plate forces are normal to the plates and
+    # their resultants pass through the centre).
     delta = 0.01 * R
     tmpl = sphere(R, n_nodes=4002)
     lo, hi = np.full(3, -(R - delta)), np.full(3, R - delta)
@@ -64,9 +63,9 @@ def test_sphere_pressed_by_six_plates_is_isotropic_and_balanced():
     np.testing.assert_allclose(diag, diag.mean(), rtol=0.05)
     off = sig - np.diag(diag)
     assert np.max(np.abs(off)) < 0.05 * abs(diag.mean())
-    # Plate forces are normal to the plates and act at their contact point: the
-    # antisymmetric part (moment of the wall forces) is round-off for a sphere centred
-    # between them, relative to the diagonal.
+    # The antisymmetric part is the moment of the plate forces about the centre / V: zero in
+    # the continuum; here it comes from the same off-centre node caps as the off-diagonal
+    # terms, so the same 5 % bound applies.
     assert np.max(np.abs(sig - sig.T)) < 0.05 * abs(diag.mean())
 
 
