@@ -5,8 +5,12 @@ Run: ``granjax run configs/rca_sweep.yaml`` (reduced, CPU) or
 A 0.2–1.0, step 0.1, 10 realisations = 3,240 clones). Every grid point
 (R, C, A) is cloned ``realisations`` times by the GA of §5.1
 (`granjax.cloning.clone_library`, batched lockstep GAs); clone k of the
-target list (grid points in R-, then C-, then A-major order, realisations
-innermost) uses seed ``seed + k``.
+target list (realisation-major: realisation 0 of every grid point, in R-,
+then C-, then A-major order, then realisation 1, …) uses seed ``seed + k``.
+With ``time_budget_s`` the job stops cloning after that wall time and writes
+its outputs for the clones done so far (results.json ``complete`` false,
+success rates over the realisations done per point); ``granjax run
+--resume RUN_DIR`` continues the sweep.
 
 Writes into the run folder:
 
@@ -58,6 +62,9 @@ class RCASweepConfig:
     ga: dict[str, float] = param(default_factory=dict,
                                  help="further granjax.cloning.GAParams overrides")
     figure_columns: int = param(0, ge=0, help="convexity panels per row in rca_grid.png (0: all in one row)")
+    time_budget_s: float = param(0.0, ge=0, unit="s",
+                                 help="stop cloning after this wall time per session (0: no limit); "
+                                      "the outputs cover the clones done, --resume continues")
 
 
 def grid_axis(spec, name: str = "axis") -> np.ndarray:
@@ -80,8 +87,10 @@ def grid_axis(spec, name: str = "axis") -> np.ndarray:
 def sweep_targets(cfg: RCASweepConfig):
     """(axes (R, C, A), targets [K, 3], grid index [K, 3]) in the sweep's clone order."""
     axes = tuple(grid_axis(getattr(cfg, n), n) for n in "RCA")
-    idx = np.array([(i, j, k) for i in range(len(axes[0])) for j in range(len(axes[1]))
-                    for k in range(len(axes[2])) for _ in range(cfg.realisations)], dtype=np.int64)
+    # Realisation-major: the first n_points clones are one realisation of every
+    # point, so a sweep stopped early (time budget) still covers the whole grid.
+    idx = np.array([(i, j, k) for _ in range(cfg.realisations) for i in range(len(axes[0]))
+                    for j in range(len(axes[1])) for k in range(len(axes[2]))], dtype=np.int64)
     targets = np.stack([axes[d][idx[:, d]] for d in range(3)], axis=1)
     return axes, targets, idx
 
@@ -198,30 +207,40 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
         progress(done, total, f"{state['ok']}/{state['n']} succeeded (this session)")
 
     lib = clone_library([tuple(t) for t in targets], key=cfg.seed, path=path, ga_params=_ga_params(cfg),
-                        batch_size=cfg.batch_size, progress=report)
+                        batch_size=cfg.batch_size, progress=report, time_budget_s=cfg.time_budget_s)
     run.add_timing("clone_s", time.perf_counter() - t0)
     shape = tuple(len(a) for a in axes)
-    rate = np.zeros(shape)
+    tried = np.zeros(shape)
+    hits = np.zeros(shape)
     example = np.full(shape, -1, dtype=np.int64)
     best = np.full(shape, np.inf)
-    for n, (i, j, k) in enumerate(idx):
-        rate[i, j, k] += lib.success[n] / cfg.realisations
-        if lib.success[n] and lib.cost[n] < best[i, j, k]:
-            best[i, j, k], example[i, j, k] = lib.cost[n], n
-    run.save_arrays("sweep", R=axes[0], C=axes[1], A=axes[2], success_rate=rate, example=example)
+    for n, k in enumerate(lib.seed - cfg.seed):
+        i, j, m = idx[k]
+        tried[i, j, m] += 1
+        hits[i, j, m] += lib.success[n]
+        if lib.success[n] and lib.cost[n] < best[i, j, m]:
+            best[i, j, m], example[i, j, m] = lib.cost[n], n
+    # Success rate over the realisations done at each point (all of them
+    # when the sweep is complete); NaN where none was done yet.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.where(tried > 0, hits / np.maximum(tried, 1), np.nan)
+    complete = len(lib) == len(targets)
+    run.save_arrays("sweep", R=axes[0], C=axes[1], A=axes[2], success_rate=rate, example=example,
+                    realisations_done=tried)
     run.plots_dir.mkdir(parents=True, exist_ok=True)
     plot_grid(run.plots_dir / "rca_grid.png", axes, lib, example, columns=cfg.figure_columns,
               title=f"{int(lib.success.sum())} of {len(lib)} clones succeeded "
-                    f"({cfg.realisations} per point)")
+                    f"({int(tried.min())}–{int(tried.max())} of {cfg.realisations} realisations per point)")
     plot_success(run.plots_dir / "success_rate.png", axes, rate)
     ok = lib.success
     points = [{"R": float(axes[0][i]), "C": float(axes[1][j]), "A": float(axes[2][k]),
-               "success_rate": float(rate[i, j, k])}
+               "success_rate": float(rate[i, j, k]), "realisations": int(tried[i, j, k])}
               for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
     wall = lib.wall_time_s
     return {
+        "complete": complete, "n_targets": len(targets),
         "n_clones": len(lib), "n_success": int(ok.sum()), "success_fraction": float(ok.mean()),
-        "n_points": int(np.prod(shape)), "n_points_reached": int((rate > 0).sum()),
+        "n_points": int(np.prod(shape)), "n_points_reached": int((hits > 0).sum()),
         "points": points,
         "distances_successful": distances(lib.target[ok], lib.achieved[ok]),
         "distances_all": distances(lib.target, lib.achieved),

@@ -66,6 +66,9 @@ class GAParams:
     refine_points: int = 0
     """two-stage refinement: after convergence with n_points, resample the best
     outline to this many control points and run again (0 = off)."""
+    patience: int = 0
+    """stop a GA whose best cost has not decreased in this many generations
+    (0 = off, the thesis: every unconverged GA runs max_generations)."""
 
     def __post_init__(self):
         checks = {
@@ -82,6 +85,7 @@ class GAParams:
             "max_generations": (self.max_generations >= 1, ">= 1"),
             "n_samples": (self.n_samples >= 50, ">= 50"),
             "geometry_stride": (1 <= self.geometry_stride <= self.n_samples // 16, "in [1, n_samples/16]"),
+            "patience": (self.patience >= 0, ">= 0 (0 = off)"),
             "refine_points": (self.refine_points == 0 or self.refine_points > self.n_points,
                               "0 or more than n_points"),
         }
@@ -170,11 +174,12 @@ def _crossover(ind1, ind2, rng: random.Random, params: GAParams):
 
 
 def _copy(ind):
-    """Copy of an individual (points and fitness): what ``toolbox.clone``
-    (deepcopy) does for this representation, ~10x faster."""
+    """Copy of an individual (points, fitness and its measured terms): what
+    ``toolbox.clone`` (deepcopy) does for this representation, ~10x faster."""
     new = creator.GranjaxGrain([p[:] for p in ind])
     if ind.fitness.valid:
         new.fitness.values = ind.fitness.values
+        new.terms = ind.terms
     return new
 
 
@@ -196,18 +201,21 @@ _CALL_SIZES = (64, 256)
 
 
 def _evaluate(fn, populations, targets):
-    """Cost of several populations in vectorised calls of a few fixed sizes.
+    """Cost of several lists of individuals in vectorised calls of a few fixed sizes.
 
     ``populations``: list of K lists of individuals (equal control-point
-    count); ``targets``: [K, 3]. Sets each individual's fitness and returns
-    per-population (costs [P], terms) tuples. All calls are dispatched
-    before any result is read, so the host and the device overlap.
+    count; a list may be empty); ``targets``: [K, 3]. Sets each
+    individual's fitness and ``terms`` (its R, C, A, penalty flags and
+    outline samples). All calls are dispatched before any result is read,
+    so the host and the device overlap.
     """
     sizes = [len(p) for p in populations]
+    total = sum(sizes)
+    if total == 0:
+        return
     polar = np.asarray([list(ind) for pop in populations for ind in pop], dtype=np.float64)
-    tgt = np.repeat(np.asarray(targets, dtype=np.float64), sizes, axis=0)
+    tgt = np.repeat(np.asarray(targets, dtype=np.float64).reshape(-1, 3), sizes, axis=0)
     xy = polar_to_xy(polar)
-    total = xy.shape[0]
     calls, o = [], 0
     while o < total:
         # The largest call size that the remainder fills, else the smallest
@@ -220,20 +228,18 @@ def _evaluate(fn, populations, targets):
         o += n
     costs = np.concatenate([np.asarray(c)[:n] for n, (c, _) in calls])
     terms = {k: np.concatenate([np.asarray(t[k])[:n] for n, (_, t) in calls]) for k in calls[0][1][1]}
-    out, o = [], 0
-    for pop, n in zip(populations, sizes):
-        c = costs[o:o + n]
-        for ind, ci in zip(pop, c):
-            ind.fitness.values = (float(ci),)
-        out.append((c, {k: v[o:o + n] for k, v in terms.items()}))
-        o += n
-    return out
+    inds = [ind for pop in populations for ind in pop]
+    for i, ind in enumerate(inds):
+        ind.fitness.values = (float(costs[i]),)
+        ind.terms = {k: v[i] for k, v in terms.items()}
 
 
 class _Run:
     """The state of one GA (one target), advanced in lockstep with others."""
 
-    def __init__(self, target, start_polar, params: GAParams, rng: random.Random, history: list):
+    def __init__(self, index, target, start_polar, params: GAParams, rng: random.Random,
+                 history: list, generations_before: int = 0, wall: float = 0.0):
+        self.index = index
         self.target = np.asarray(target, dtype=np.float64)
         self.params = params
         self.rng = rng
@@ -244,16 +250,35 @@ class _Run:
         self.pop = [creator.GranjaxGrain([list(p) for p in start_polar])
                     for _ in range(params.population)]
         self.best = None
-        self.best_terms = None
         self.generations = -1  # the evaluation of the initial population makes it 0
+        self.generations_before = generations_before  # of an earlier stage (refinement)
+        self.wall = wall
+        self.n_points = len(start_polar)
+
+    @property
+    def converged(self) -> bool:
+        return self.generations >= 0 and self.history[-1] < self.params.tolerance
+
+    @property
+    def stalled(self) -> bool:
+        """No decrease of the best cost in the last ``patience`` generations."""
+        k = self.params.patience
+        return bool(k) and self.generations >= k and not self.history[-1] < self.history[-1 - k]
 
     @property
     def done(self) -> bool:
-        return self.generations >= 0 and (self.history[-1] < self.params.tolerance
+        return self.generations >= 0 and (self.converged or self.stalled
                                           or self.generations >= self.params.max_generations)
 
     def propose(self):
-        """Offspring of the current population (selection, crossover, mutation)."""
+        """Offspring of the current population (selection, crossover, mutation).
+
+        An offspring that neither crossover nor mutation touched keeps its
+        parent's cost (DEAP's ``invalid_ind`` rule), so only changed
+        individuals are evaluated again: the cost is a deterministic function
+        of the control points, so the GA's decisions are those of
+        re-evaluating everyone, up to rounding of the batch (~1e-16).
+        """
         if self.generations < 0:
             return self.pop
         offspring = [_copy(ind) for ind in _pairwise_tournament(self.pop, self.rng)]
@@ -261,30 +286,68 @@ class _Run:
         for a, b in zip(offspring[0::2], offspring[1::2]):
             if self.rng.random() < self.params.p_crossover:
                 self.toolbox.mate(a, b)
+                del a.fitness.values, b.fitness.values
         for ind in offspring:
             if self.rng.random() < self.params.p_mutate:
                 self.toolbox.mutate(ind)
+                if ind.fitness.valid:
+                    del ind.fitness.values
         return offspring
 
-    def accept(self, offspring, costs, terms):
+    def accept(self, offspring):
         self.pop = offspring
         self.generations += 1
+        costs = [ind.fitness.values[0] for ind in offspring]
         k = int(np.argmin(costs))
         if self.best is None or costs[k] <= self.best.fitness.values[0]:
             self.best = _copy(offspring[k])
-            self.best_terms = {name: v[k] for name, v in terms.items()}
         self.history.append(float(self.best.fitness.values[0]))
 
 
-def _run_lockstep(runs: list, fn):
-    """Advance all runs a generation at a time, one cost call per generation."""
-    active = [r for r in runs if not r.done]
-    while active:
+def _run_stream(runs, fn_of, pool: int, on_done, stop=None):
+    """Advance up to ``pool`` GAs a generation at a time, one cost call per generation.
+
+    ``runs`` is an iterator of `_Run`; a finished GA is handed to
+    ``on_done(run)``, which may return a follow-up run (the refinement
+    stage) that joins the pool; the pool is refilled from ``runs``, so the
+    cost calls stay full while GAs finish. ``fn_of(params)`` gives the cost
+    function of a run. Each generation's wall time is shared among the
+    active GAs in proportion to the individuals evaluated for each. When
+    ``stop()`` turns true the stream returns at once; unfinished GAs are
+    dropped (a rerun with the same seed repeats them exactly).
+    """
+    runs = iter(runs)
+    active: list[_Run] = []
+    while stop is None or not stop():
+        while len(active) < pool:
+            nxt = next(runs, None)
+            if nxt is None:
+                break
+            active.append(nxt)
+        if not active:
+            return
+        t0 = time.perf_counter()
         proposals = [r.propose() for r in active]
-        results = _evaluate(fn, proposals, [r.target for r in active])
-        for r, prop, (c, t) in zip(active, proposals, results):
-            r.accept(prop, c, t)
-        active = [r for r in active if not r.done]
+        todo = [[ind for ind in prop if not ind.fitness.valid] for prop in proposals]
+        # One group per control-point count (the refinement stage has more).
+        for n in sorted({r.n_points for r in active}):
+            group = [i for i, r in enumerate(active) if r.n_points == n]
+            _evaluate(fn_of(active[group[0]].params), [todo[i] for i in group],
+                      [active[i].target for i in group])
+        dt = time.perf_counter() - t0
+        work = np.asarray([len(t) for t in todo], dtype=np.float64)
+        share = work / work.sum() if work.sum() > 0 else np.full(len(active), 1 / len(active))
+        still = []
+        for r, prop, w in zip(active, proposals, share):
+            r.accept(prop)
+            r.wall += dt * w
+            if r.done:
+                follow = on_done(r)
+                if follow is not None:
+                    still.append(follow)
+            else:
+                still.append(r)
+        active = still
 
 
 def clone_2d(target, *, key: int | Any, **ga_params) -> CloneResult:
@@ -309,8 +372,25 @@ def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
     GA k has its own host RNG seeded with ``seeds[k]``; its grain equals
     ``clone_2d(targets[k], key=seeds[k])``: an individual's cost depends on
     its batch only through rounding (~1e-16 relative), which does not change
-    the GA's decisions except in an exact tie (checked by a test). ``wall_time_s`` of each result is
-    the batch's wall time divided by the number of clones.
+    the GA's decisions except in an exact tie (checked by a test).
+    ``wall_time_s`` of each result is its share of the batch's wall time
+    (each generation's time split by the individuals evaluated per GA).
+    """
+    out: dict[int, CloneResult] = {}
+    clone_stream(targets, seeds=seeds, pool=max(1, len(targets)),
+                 on_result=lambda k, res: out.__setitem__(k, res), **ga_params)
+    return [out[k] for k in range(len(targets))]
+
+
+def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, **ga_params) -> None:
+    """Clone one grain per target with at most ``pool`` GAs in lockstep at a time.
+
+    As GAs finish, the next targets start, so every generation's cost calls
+    stay full. ``on_result(k, CloneResult)`` is called as clone k finishes
+    (not in target order). Clone k equals ``clone_2d(targets[k], key=seeds[k])``
+    (see `clone_batch`). ``stop``: optional callable checked every
+    generation; when it returns true, the stream ends and the clones not yet
+    finished are not reported.
     """
     params = GAParams(**ga_params)
     targets = [tuple(float(t) for t in tgt) for tgt in targets]
@@ -320,42 +400,49 @@ def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
     for tgt in targets:
         if len(tgt) != 3 or not all(0 < t <= 1 for t in tgt):
             raise ValueError(f"target (R, C, A) = {tgt}: expected three values in (0, 1]")
+    if pool < 1:
+        raise ValueError(f"clone_stream: pool = {pool}, expected >= 1")
     _ensure_creator()
-    t0 = time.perf_counter()
-    histories = [[] for _ in targets]
-    runs = [_Run(tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
-                 random.Random(seed), hist) for tgt, seed, hist in zip(targets, seeds, histories)]
-    _run_lockstep(runs, cost_mod.population_cost_fn(params))
-    gens = [r.generations for r in runs]
+    fine = None
     if params.refine_points:
         fine = dataclasses.replace(params, n_points=params.refine_points, refine_points=0,
                                    sigma_r=params.sigma_r / 2)
-        stage2 = {}
-        for k, r in enumerate(runs):
-            if r.history[-1] < params.tolerance:
-                dense = _resample(r.best_terms["samples"], params.refine_points)
-                polar = np.stack([np.linalg.norm(dense, axis=1),
-                                  np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
-                # The refined stage starts over with its own tolerance check, so
-                # the coarse stage's final cost is dropped from its history.
-                stage2[k] = _Run(r.target, polar, fine, r.rng, r.history)
-        _run_lockstep(list(stage2.values()), cost_mod.population_cost_fn(fine))
-        for k, r2 in stage2.items():
-            runs[k] = r2
-            gens[k] += r2.generations
-    wall = time.perf_counter() - t0
-    results = []
-    for r, tgt, seed, g in zip(runs, targets, seeds, gens):
-        t = r.best_terms
-        penalties = float(t["n_sharp"]) + float(t["self_intersecting"]) + float(t["bottleneck"])
-        results.append(CloneResult(
-            target=tgt, achieved=(float(t["R"]), float(t["C"]), float(t["A"])),
-            cost=r.history[-1], cost_history=np.asarray(r.history), generations=g,
-            success=bool(r.history[-1] < r.params.tolerance and penalties == 0), seed=seed,
-            wall_time_s=wall / len(runs), control_points=polar_to_xy(np.asarray(list(r.best))),
-            outline=np.asarray(t["samples"]), params=params,
-        ))
-    return results
+
+    def fn_of(p):
+        return cost_mod.population_cost_fn(p)
+
+    def starts():
+        for k, (tgt, seed) in enumerate(zip(targets, seeds)):
+            yield _Run(k, tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
+                       random.Random(seed), [])
+
+    def done(r: _Run):
+        if fine is not None and r.params is params and r.converged:
+            dense = _resample(r.best.terms["samples"], params.refine_points)
+            polar = np.stack([np.linalg.norm(dense, axis=1),
+                              np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
+            # The refined stage starts over with its own tolerance check, so
+            # the coarse stage's final cost is dropped from its history.
+            return _Run(r.index, r.target, polar, fine, r.rng, r.history,
+                        generations_before=r.generations, wall=r.wall)
+        if on_result is not None:
+            on_result(r.index, _result(r, targets[r.index], seeds[r.index], params))
+        return None
+
+    _run_stream(starts(), fn_of, pool, done, stop)
+
+
+def _result(r: _Run, target, seed, params: GAParams) -> CloneResult:
+    t = r.best.terms
+    penalties = float(t["n_sharp"]) + float(t["self_intersecting"]) + float(t["bottleneck"])
+    return CloneResult(
+        target=target, achieved=(float(t["R"]), float(t["C"]), float(t["A"])),
+        cost=r.history[-1], cost_history=np.asarray(r.history),
+        generations=r.generations_before + r.generations,
+        success=bool(r.history[-1] < r.params.tolerance and penalties == 0), seed=seed,
+        wall_time_s=r.wall, control_points=polar_to_xy(np.asarray(list(r.best))),
+        outline=np.asarray(t["samples"]), params=params,
+    )
 
 
 def _resample(outline: np.ndarray, n: int) -> np.ndarray:

@@ -27,7 +27,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 import granjax
-from granjax.cloning.ga2d import CloneResult, GAParams, clone_batch
+from granjax.cloning.ga2d import CloneResult, GAParams
 
 _KEYS = ("outlines", "control_points", "target", "achieved", "cost", "generations", "success",
          "seed", "wall_time_s")
@@ -117,18 +117,24 @@ class ShapeLibrary:
 
 def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None = None,
                   batch_size: int = 32,
-                  progress: Callable[[int, int, CloneResult], None] | None = None) -> ShapeLibrary:
+                  progress: Callable[[int, int, CloneResult], None] | None = None,
+                  save_every_s: float = 60.0, time_budget_s: float = 0.0) -> ShapeLibrary:
     """Clone one grain per target (R, C, A); resumable when ``path`` is given.
 
-    Targets are cloned ``batch_size`` at a time with `clone_batch` (all GAs of
-    a batch share one vectorised cost call per generation). Clone k uses seed
+    At most ``batch_size`` GAs run in lockstep (one vectorised cost call per
+    generation, `granjax.cloning.ga2d.clone_stream`); as a GA finishes, the
+    next target starts, so the calls stay full. Clone k uses seed
     ``base_seed + k``, so a library is reproducible and a resumed library
-    equals an uninterrupted one. With ``path``, the library is saved
-    (atomically) after every batch and a rerun skips the clones it holds.
+    equals an uninterrupted one. With ``path``, the finished clones are saved
+    (atomically) every ``save_every_s`` seconds of wall time and at the end;
+    a rerun skips the clones the file holds. The returned library is in
+    target order. ``time_budget_s`` > 0 stops cloning after that much wall
+    time: the library then holds the clones finished so far (check
+    ``len(lib)``), and a rerun with ``path`` continues.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    from granjax.cloning.ga2d import _seed_of
+    from granjax.cloning.ga2d import _seed_of, clone_stream
 
     targets = [tuple(float(v) for v in t) for t in targets]
     base_seed = _seed_of(key)
@@ -140,29 +146,55 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     lib = None
     if path is not None and Path(path).exists():
         lib = ShapeLibrary.load(path)
-        if lib.provenance.get("base_seed") != base_seed or lib.provenance.get("ga_params") != provenance["ga_params"]:
+        stored = lib.provenance.get("ga_params")
+        if stored is not None:  # libraries written before a GA parameter existed lack it
+            stored = {**dataclasses.asdict(GAParams()), **stored}
+        if lib.provenance.get("base_seed") != base_seed or stored != provenance["ga_params"]:
             raise ValueError(f"{path}: existing library was made with another seed or GA parameters; "
                              "use another path to start a new library")
-        n_done = len(lib)
-        if [tuple(t) for t in lib.target.tolist()] != targets[:n_done]:
+        ks = lib.seed.astype(np.int64) - base_seed
+        if np.any(ks < 0) or np.any(ks >= len(targets)) or any(
+                tuple(lib.target[i].tolist()) != targets[k] for i, k in enumerate(ks)):
             raise ValueError(f"{path}: existing library's targets differ from the requested ones")
         provenance = lib.provenance
-    n_done = 0 if lib is None else len(lib)
+    done = set() if lib is None else set((lib.seed.astype(np.int64) - base_seed).tolist())
+    todo = [k for k in range(len(targets)) if k not in done]
     new: list[CloneResult] = []
-    for k0 in range(n_done, len(targets), batch_size):
-        ks = range(k0, min(k0 + batch_size, len(targets)))
-        batch = clone_batch([targets[k] for k in ks], seeds=[base_seed + k for k in ks], **ga_params)
-        new.extend(batch)
+    state = {"saved": time.perf_counter(), "count": len(done)}
+
+    def current():
+        parts = ([lib] if lib is not None else []) + (
+            [ShapeLibrary.from_results(new, provenance)] if new else [])
+        out = parts[0]
+        for p in parts[1:]:
+            out = _concat(out, p)
+        return out.select(np.argsort(out.seed, kind="stable"))
+
+    def finished(i, res):
+        new.append(res)
+        state["count"] += 1
         if progress is not None:
-            for k, res in zip(ks, batch):
-                progress(k + 1, len(targets), res)
-        if path is not None:
-            lib_new = ShapeLibrary.from_results(new, provenance)
-            (lib_new if lib is None else _concat(lib, lib_new)).save(path)
-    if not new:
-        return lib
-    lib_new = ShapeLibrary.from_results(new, provenance)
-    return lib_new if lib is None else _concat(lib, lib_new)
+            progress(state["count"], len(targets), res)
+        if path is not None and time.perf_counter() - state["saved"] >= save_every_s:
+            current().save(path)
+            state["saved"] = time.perf_counter()
+
+    if time_budget_s < 0:
+        raise ValueError(f"time_budget_s must be >= 0 (0 = no limit), got {time_budget_s}")
+    t_end = time.perf_counter() + time_budget_s
+    stop = (lambda: time.perf_counter() > t_end) if time_budget_s else None
+    if todo:
+        clone_stream([targets[k] for k in todo], seeds=[base_seed + k for k in todo], pool=batch_size,
+                     on_result=finished, stop=stop, **ga_params)
+    if lib is None and not new:
+        if not targets:
+            raise ValueError("clone_library: no targets")
+        raise ValueError(f"clone_library: the time budget of {time_budget_s} s ended before any clone "
+                         "finished; nothing was saved (raise time_budget_s)")
+    out = current()
+    if path is not None and new:
+        out.save(path)
+    return out
 
 
 def _concat(a: ShapeLibrary, b: ShapeLibrary) -> ShapeLibrary:

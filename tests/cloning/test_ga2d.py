@@ -5,9 +5,10 @@ import random
 import numpy as np
 import pytest
 
-from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_batch, clone_library
+from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_batch, clone_library, clone_stream
 from granjax.cloning.cost import population_cost_fn
-from granjax.cloning.ga2d import _crossover, _ensure_creator, _mutate, initial_control_points, polar_to_xy
+from granjax.cloning.ga2d import (_crossover, _ensure_creator, _evaluate, _mutate, _Run, initial_control_points,
+                                 polar_to_xy)
 from granjax.shape import descriptors2d as d2
 
 
@@ -175,3 +176,114 @@ def test_library_save_load_and_resume(tmp_path):
     assert loaded.provenance["base_seed"] == 11
     with pytest.raises(ValueError, match="seed"):
         clone_library(targets, key=12, path=path, ga_params=kw)
+
+
+def test_unchanged_offspring_keep_a_cost_equal_to_reevaluation():
+    # Offspring untouched by crossover and mutation are not evaluated again
+    # (DEAP's invalid_ind rule). Their kept cost must equal a fresh
+    # evaluation of their control points: the cost is a deterministic
+    # function of the points; a call of another size may round differently
+    # (1e-16 relative seen in float64, 1e-12 allowed).
+    _ensure_creator()
+    params = GAParams(max_generations=10)
+    fn = population_cost_fn(params)
+    target = (0.5, 0.9, 0.6)
+    run = _Run(0, target, initial_control_points(0.6, 8, 300.0), params, random.Random(3), [])
+    kept = 0
+    for _ in range(6):
+        offspring = run.propose()
+        stale = [ind for ind in offspring if ind.fitness.valid]
+        kept += len(stale)
+        cached = [ind.fitness.values[0] for ind in stale]
+        _evaluate(fn, [[ind for ind in offspring if not ind.fitness.valid]], [target])
+        run.accept(offspring)
+        fresh = [_creator_copy(ind) for ind in stale]
+        _evaluate(fn, [fresh], [target])
+        np.testing.assert_allclose([ind.fitness.values[0] for ind in fresh], cached, rtol=1e-12)
+    # p_mutate = 0.5 and p_crossover = 0.2: about 0.5 · 0.8 = 40 % of the
+    # offspring are untouched; over 5 generations of 50 that is ~100 ± 11.
+    assert 60 < kept < 140
+
+
+def _creator_copy(ind):
+    from deap import creator
+
+    return creator.GranjaxGrain([p[:] for p in ind])
+
+
+def test_patience_stops_a_stalled_ga_and_leaves_converging_ones_alone():
+    # Unreachable target: with patience k the GA stops at the first
+    # generation g >= k whose best cost is not below generation g − k's, and
+    # the history up to there is the one of the GA without the rule (the
+    # rule only truncates).
+    full = clone_2d((1.0, 0.7, 1.0), key=0, max_generations=60)
+    short = clone_2d((1.0, 0.7, 1.0), key=0, max_generations=60, patience=5)
+    h, g = short.cost_history, short.generations
+    assert not short.success and g < 60
+    assert not h[g] < h[g - 5]
+    assert all(h[j] < h[j - 5] for j in range(5, g))
+    np.testing.assert_allclose(h, full.cost_history[:g + 1], rtol=1e-12)
+    # A target reached in fewer generations than it ever stalls is unaffected.
+    a = clone_2d((0.6, 0.95, 0.6), key=1)
+    b = clone_2d((0.6, 0.95, 0.6), key=1, patience=25)
+    assert a.success and b.success
+    np.testing.assert_array_equal(a.control_points, b.control_points)
+    with pytest.raises(ValueError, match="patience"):
+        GAParams(patience=-1)
+
+
+def test_stream_with_a_small_pool_equals_the_batch():
+    # Three targets through a pool of two lockstep GAs (the third starts when
+    # one finishes): each clone equals its clone_batch result, and results
+    # are reported as clones finish.
+    targets = [(0.4, 0.85, 0.7), (0.6, 0.95, 0.6), (0.8, 0.98, 0.9)]
+    batch = clone_batch(targets, seeds=[5, 6, 7], max_generations=12)
+    got = {}
+    clone_stream(targets, seeds=[5, 6, 7], pool=2, max_generations=12,
+                 on_result=lambda k, r: got.__setitem__(k, r))
+    assert sorted(got) == [0, 1, 2]
+    for k, res in enumerate(batch):
+        np.testing.assert_array_equal(got[k].control_points, res.control_points)
+        np.testing.assert_allclose(got[k].cost_history, res.cost_history, rtol=1e-12)
+        assert got[k].wall_time_s > 0
+
+
+def test_library_resumes_from_clones_finished_out_of_order(tmp_path):
+    # With a pool, clones finish out of target order, so a saved library may
+    # hold clones 0 and 2 but not 1; the resume must clone only 1 and return
+    # the library in target order, equal to an uninterrupted one.
+    targets = [(0.6, 0.95, 0.6), (0.5, 0.9, 0.5), (0.7, 0.97, 0.8)]
+    kw = dict(max_generations=15)
+    full = clone_library(targets, key=3, ga_params=kw, batch_size=3)
+    path = tmp_path / "lib.npz"
+    full.select(np.array([True, False, True])).save(path)
+    seen = []
+    resumed = clone_library(targets, key=3, path=path, ga_params=kw, batch_size=2,
+                            progress=lambda done, total, res: seen.append(res.seed))
+    assert seen == [4]
+    np.testing.assert_array_equal(resumed.seed, [3, 4, 5])
+    np.testing.assert_array_equal(resumed.control_points, full.control_points)
+    np.testing.assert_array_equal(ShapeLibrary.load(path).seed, [3, 4, 5])
+
+
+def test_stream_stops_when_asked_and_a_rerun_repeats_the_rest():
+    # stop() ends the stream at once: GAs still running are not reported, and
+    # running them again later (same seeds) gives what an uninterrupted
+    # stream gives — the basis of clone_library's time budget and resume.
+    targets = [(0.6, 0.95, 0.6), (1.0, 0.7, 1.0), (0.5, 0.9, 0.5)]
+    kw = dict(max_generations=30)
+    full = {}
+    clone_stream(targets, seeds=[0, 1, 2], pool=3, on_result=lambda k, r: full.__setitem__(k, r), **kw)
+    part = {}
+    clone_stream(targets, seeds=[0, 1, 2], pool=3, on_result=lambda k, r: part.__setitem__(k, r),
+                 stop=lambda: len(part) >= 1, **kw)
+    assert len(part) == 1
+    (k0, r0), = part.items()
+    assert full[k0].generations < 30  # the first to finish converged; (1, 0.7, 1) runs to 30
+    np.testing.assert_array_equal(r0.control_points, full[k0].control_points)
+    rest = [k for k in range(3) if k != k0]
+    again = {}
+    clone_stream([targets[k] for k in rest], seeds=rest, pool=2,
+                 on_result=lambda k, r: again.__setitem__(rest[k], r), **kw)
+    for k in rest:
+        np.testing.assert_array_equal(again[k].control_points, full[k].control_points)

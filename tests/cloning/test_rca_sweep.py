@@ -30,6 +30,11 @@ def test_grid_axis_and_target_order():
     # Thesis sweep: 9 R × 4 C × 9 A points × 10 realisations = 3,240 clones (§5.1).
     assert [len(a) for a in axes] == [9, 4, 9] and len(targets) == 3240
     np.testing.assert_allclose(targets, np.stack([axes[d][idx[:, d]] for d in range(3)], 1))
+    # Realisation-major: every block of 324 clones visits each grid point once,
+    # so a sweep stopped early (time budget) covers the grid evenly.
+    for r in range(10):
+        block = {tuple(v) for v in idx[r * 324:(r + 1) * 324].tolist()}
+        assert len(block) == 324
     with pytest.raises(ValueError, match="R"):
         grid_axis((0.2, 1.2, 0.1), "R")
     with pytest.raises(ValueError, match="step"):
