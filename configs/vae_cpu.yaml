@@ -1,13 +1,17 @@
 # CPU-sized grain VAE (the Tables 5.2/5.3 layout with widths ÷ 8: 8-16-32-64-128, hidden 256,
 # d = 20), sized so that a shared 2-core CPU finishes it in a session:
 #   granjax run configs/vae_cpu.yaml
-# Data: random smooth outlines (granjax.latent.data.random_outlines); set data.n_ga > 0 to add GA
-# clones over (R, C, A) (seconds each on a CPU). Images per SPEC G5, cached under data.cache_dir.
+# Data: random smooth outlines (granjax.latent.data.random_outlines) and/or GA clones: the
+# successful clones of a saved shape library (data.library, e.g. the library.npz of an rca_sweep
+# run), or new clones for data.n_ga random (R, C, A) targets. To train on GA clones only:
+#   granjax run configs/vae_cpu.yaml --set data.library=RUN_DIR/library.npz --set data.n_fourier=0
+# Images per SPEC G5, cached under data.cache_dir.
 job: vae_train
 seed: 0
 data:
   n_fourier: 1200
   n_ga: 0
+  library: ""
   ga_max_generations: 80
   holdout: 0.1
 model:

@@ -197,7 +197,7 @@ def _pairwise_tournament(population, rng: random.Random):
 #: it fills, the rest padded up to the smallest, so a whole sweep (whose
 #: batch shrinks as GAs finish) compiles at most len(_CALL_SIZES) shapes
 #: instead of one per batch size, and pads fewer than 64 individuals.
-_CALL_SIZES = (64, 256)
+_CALL_SIZES = (64, 128)
 
 
 def _evaluate(fn, populations, targets):

@@ -4,9 +4,11 @@ The thesis trains on 10,000 GA clones spread uniformly over (R, C, A). GA
 clones cost seconds each on a CPU, so a dataset here is a mix of two sources,
 always recorded in ``GrainImages.source``:
 
-* ``"ga"``: successful GA clones (`granjax.cloning`) for targets drawn
-  uniformly from the thesis box R ∈ [0.2, 1], C ∈ [0.7, 1], A ∈ [0.2, 1]
-  (`clone_library_batched`, resumable, chunks of GAs run in lockstep);
+* ``"ga"``: successful GA clones (`granjax.cloning`), either from a saved
+  `ShapeLibrary` file (``library``: e.g. the ``library.npz`` of an (R, C, A)
+  sweep run, `experiments/rca_sweep.py`) or made here for ``n_ga`` targets
+  drawn uniformly from the thesis box R ∈ [0.2, 1], C ∈ [0.7, 1],
+  A ∈ [0.2, 1] (`granjax.cloning.clone_library`: lockstep GAs, resumable);
 * ``"fourier"``: random smooth star-shaped outlines (`random_outlines`): a
   radius r(θ) = 1 + Σ_k a_k cos(kθ + φ_k) with decaying random Fourier
   amplitudes, stretched to a random aspect ratio, so that they cover round,
@@ -27,7 +29,7 @@ from typing import Iterator
 
 import numpy as np
 
-__all__ = ["GrainImages", "RCA_BOX", "batches", "build_dataset", "from_outlines", "clone_library_batched", "flip_augment",
+__all__ = ["GrainImages", "RCA_BOX", "batches", "build_dataset", "from_outlines", "flip_augment", "from_library",
            "images_from_outlines", "random_outlines", "random_targets", "split"]
 
 RCA_BOX = ((0.2, 1.0), (0.7, 1.0), (0.2, 1.0))
@@ -185,38 +187,6 @@ def from_outlines(outlines, source: str, *, measure: bool = True, rca=None) -> G
     return GrainImages(images, outlines, np.full(len(outlines), source), np.asarray(rca, dtype=np.float64))
 
 
-def clone_library_batched(targets, *, seed: int, path=None, chunk: int = 32, ga_params: dict | None = None,
-                          progress=None):
-    """GA clones of ``targets`` (§5.1) in chunks of lockstep GAs; resumable through ``path``.
-
-    Clone k uses seed ``seed + k`` (`granjax.cloning.ga2d.clone_batch`). With
-    ``path`` the `ShapeLibrary` is saved after every chunk and a rerun with the
-    same targets continues after the last saved clone. Returns the
-    `ShapeLibrary` (all clones; select ``success`` for the training set).
-    """
-    from granjax.cloning import ShapeLibrary
-    from granjax.cloning.ga2d import clone_batch
-    from granjax.cloning.library import _concat
-
-    targets = np.asarray(targets, dtype=np.float64)
-    lib = None
-    if path is not None and Path(path).exists():
-        lib = ShapeLibrary.load(path)
-        if not np.array_equal(lib.target, targets[:len(lib)]):
-            raise ValueError(f"{path}: existing library's targets differ from the requested ones")
-    start = 0 if lib is None else len(lib)
-    for s in range(start, len(targets), chunk):
-        part = targets[s:s + chunk]
-        res = clone_batch(part, seeds=[seed + s + j for j in range(len(part))], **(ga_params or {}))
-        new = ShapeLibrary.from_results(res, {"base_seed": seed, "ga_params": ga_params or {}})
-        lib = new if lib is None else _concat(lib, new)
-        if path is not None:
-            lib.save(path)
-        if progress is not None:
-            progress(len(lib), len(targets), f"{int(lib.success.sum())} successful clones")
-    return lib
-
-
 def split(n: int, holdout: float, *, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Random (train, held-out) index arrays of ``range(n)``; ``holdout`` is the held-out fraction in (0, 1)."""
     if not 0 < holdout < 1:
@@ -251,21 +221,48 @@ def batches(n: int, batch_size: int, *, seed: int, drop_last: bool = True) -> It
         yield perm[s:s + batch_size]
 
 
-def build_dataset(*, n_fourier: int, n_ga: int, seed: int, cache_dir="runs/.cache/latent",
-                  ga_params: dict | None = None, chunk: int = 32, progress=None) -> GrainImages:
-    """The training set: ``n_fourier`` random smooth outlines + the successful clones of ``n_ga`` GA targets.
+def from_library(path, *, max_grains: int = 0) -> GrainImages:
+    """Images of the successful clones of a saved `ShapeLibrary` (``source`` "ga").
 
-    Cached under ``cache_dir`` (the GA library is resumable, the image sets are
-    reused when their parameters match), so a rerun costs nothing. The GA
-    targets are uniform in `RCA_BOX` (seed ``seed``); the GA settings are
-    ``ga_params`` (default: thesis settings with ``max_generations`` 80).
+    (R, C, A) are the GA's achieved values. ``max_grains`` > 0 keeps the
+    first that many successful clones (library order). Raises if the file
+    is not a shape library or holds no successful clone.
     """
-    if n_fourier < 0 or n_ga < 0 or n_fourier + n_ga == 0:
-        raise ValueError(f"need n_fourier >= 0, n_ga >= 0 and at least one grain, got {n_fourier}, {n_ga}")
+    from granjax.cloning import ShapeLibrary
+
+    lib = ShapeLibrary.load(path)
+    ok = lib.select(lib.success)
+    if len(ok) == 0:
+        raise ValueError(f"{path}: the shape library holds no successful clone ({len(lib)} clones)")
+    if max_grains:
+        ok = ok.select(np.arange(min(max_grains, len(ok))))
+    return from_outlines(ok.outlines, "ga", rca=ok.achieved)
+
+
+def build_dataset(*, n_fourier: int, n_ga: int, seed: int, cache_dir="runs/.cache/latent",
+                  ga_params: dict | None = None, chunk: int = 32, progress=None,
+                  library: str | Path = "", max_library: int = 0) -> GrainImages:
+    """The training set: ``n_fourier`` random smooth outlines + GA clones.
+
+    GA clones come from the saved shape library ``library`` (its successful
+    clones, at most ``max_library`` of them if > 0) and/or from ``n_ga`` new
+    GA targets uniform in `RCA_BOX` (seed ``seed``, settings ``ga_params``,
+    default: thesis settings with ``max_generations`` 80; only the
+    successful clones are kept). Generated sets are cached under
+    ``cache_dir`` (the GA library is resumable, image sets are reused when
+    their parameters match), so a rerun costs nothing.
+    """
+    if n_fourier < 0 or n_ga < 0 or n_fourier + n_ga == 0 and not library:
+        raise ValueError(f"need n_fourier >= 0, n_ga >= 0 and at least one source of grains, got "
+                         f"n_fourier={n_fourier}, n_ga={n_ga}, library={str(library)!r}")
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     ga_params = dict({"max_generations": 80} if ga_params is None else ga_params)
     parts = []
+    if library:
+        parts.append(from_library(library, max_grains=max_library))
+        if progress is not None:
+            progress(len(parts[-1]), len(parts[-1]), f"{len(parts[-1])} GA clones imaged from {library}")
     if n_fourier:
         f = cache / f"fourier_{n_fourier}_s{seed}.npz"
         # random_outlines draws outline after outline, so a larger cached set's prefix is this set
@@ -286,8 +283,15 @@ def build_dataset(*, n_fourier: int, n_ga: int, seed: int, cache_dir="runs/.cach
         if img_path.exists():
             parts.append(GrainImages.load(img_path))
         else:
-            lib = clone_library_batched(random_targets(n_ga, seed=seed), seed=seed, path=lib_path,
-                                        chunk=chunk, ga_params=ga_params, progress=progress)
+            from granjax.cloning import clone_library
+
+            def report(done, total, res, _ok=[0]):
+                _ok[0] += bool(res.success)
+                progress(done, total, f"{_ok[0]} successful clones (this session)")
+
+            lib = clone_library([tuple(t) for t in random_targets(n_ga, seed=seed)], key=seed,
+                                path=lib_path, ga_params=ga_params, batch_size=chunk,
+                                progress=report if progress is not None else None)
             ok = lib.select(lib.success)
             if len(ok):
                 part = from_outlines(ok.outlines, "ga", rca=ok.achieved)

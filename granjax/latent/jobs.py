@@ -35,6 +35,9 @@ class DataConfig:
     n_fourier: int = param(600, ge=0, help="random smooth star-shaped outlines")
     n_ga: int = param(0, ge=0, help="GA clone targets uniform over (R, C, A) (only successful clones are kept)")
     ga_max_generations: int = param(80, ge=1, help="GA generation limit (thesis: 500)")
+    library: str = param("", help="a saved shape library (.npz, e.g. an rca_sweep run's library.npz) "
+                                  "whose successful clones join the data set")
+    max_library: int = param(0, ge=0, help="use at most this many of the library's successful clones (0: all)")
     holdout: float = param(0.1, gt=0, lt=1, help="held-out fraction")
     cache_dir: str = param("runs/.cache/latent", help="where generated image sets are cached")
 
@@ -91,6 +94,7 @@ def _dataset(cfg, progress):
 
     ds = build_dataset(n_fourier=cfg.data.n_fourier, n_ga=cfg.data.n_ga, seed=cfg.seed,
                        cache_dir=cfg.data.cache_dir, ga_params={"max_generations": cfg.data.ga_max_generations},
+                       library=cfg.data.library, max_library=cfg.data.max_library,
                        progress=progress)
     train_idx, test_idx = split(len(ds), cfg.data.holdout, seed=cfg.seed)
     return ds, train_idx, test_idx

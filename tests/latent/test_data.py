@@ -53,3 +53,37 @@ def test_grain_images_save_load_round_trip(tmp_path):
     g = GrainImages(imgs, np.zeros((3, 5, 2)), np.array(["ga", "fourier", "ga"]), np.full((3, 3), 0.5))
     g2 = GrainImages.load(g.save(tmp_path / "g.npz"))
     assert np.array_equal(g2.images, imgs) and list(g2.source) == ["ga", "fourier", "ga"]
+
+
+def test_dataset_from_a_saved_library_and_from_new_ga_clones(tmp_path):
+    from granjax.cloning import ShapeLibrary, clone_library
+    from granjax.latent.data import build_dataset
+
+    # A saved library (e.g. an rca_sweep run's library.npz): only its
+    # successful clones become images, with the GA's achieved (R, C, A).
+    lib = clone_library([(0.6, 0.95, 0.6), (1.0, 0.7, 1.0), (0.5, 0.9, 0.5)], key=2,
+                        ga_params=dict(max_generations=40))
+    assert lib.success.tolist() == [True, False, True]
+    path = lib.save(tmp_path / "lib.npz")
+    ds = build_dataset(n_fourier=0, n_ga=0, seed=0, cache_dir=tmp_path / "c", library=path)
+    assert len(ds) == 2 and set(ds.source) == {"ga"}
+    np.testing.assert_array_equal(ds.rca, lib.achieved[lib.success])
+    # Each image is that of its clone's outline (the renderer is checked
+    # against exact coverage above), in library order.
+    np.testing.assert_array_equal(ds.images, images_from_outlines(lib.outlines[lib.success]))
+    assert len(build_dataset(n_fourier=0, n_ga=0, seed=0, cache_dir=tmp_path / "c", library=path,
+                             max_library=1)) == 1
+    bad = lib.select(~lib.success).save(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="no successful clone"):
+        build_dataset(n_fourier=0, n_ga=0, seed=0, cache_dir=tmp_path / "c", library=bad)
+    with pytest.raises(ValueError, match="source"):
+        build_dataset(n_fourier=0, n_ga=0, seed=0, cache_dir=tmp_path / "c")
+    # New GA clones (n_ga): the library is cached and resumable; the data set
+    # holds the successful ones.
+    kw = dict(n_fourier=2, n_ga=3, seed=0, cache_dir=tmp_path / "c2", ga_params={"max_generations": 30})
+    ds2 = build_dataset(**kw)
+    cached = ShapeLibrary.load(next((tmp_path / "c2").glob("ga_library_*.npz")))
+    assert len(cached) == 3 and cached.success.any()
+    assert len(ds2) == 2 + int(cached.success.sum())
+    assert (ds2.source == "ga").sum() == cached.success.sum()
+    assert len(build_dataset(**kw)) == len(ds2)  # a rerun reads the cache
