@@ -4,12 +4,13 @@ Prints the device, then
 
 1. the population cost (eq. 5.4: 8 control points → 500 spline samples →
    R, C, A, sharp-corner / self-intersection / bottleneck penalties) for the
-   two call sizes the GA uses (64 and 256 individuals): compile time (first
+   two call sizes the GA uses (64 and 128 individuals): compile time (first
    call) and steady-state run time, as population evaluations per second;
 2. single clones (`clone_2d`) of targets spread over the sweep grid:
    median and 90th-percentile wall time per clone, generations used;
-3. a batch of lockstep GAs (`clone_batch`) over targets spread over the grid:
-   wall time per clone (batch wall / clones), evaluations per second.
+3. a stream of lockstep GAs (`clone_stream`, at most ``--pool`` at a time,
+   refilled as GAs finish — what `clone_library` and the sweep use) over
+   targets spread over the grid: wall time per clone, evaluations per second.
 
 Compile time is excluded from 2 and 3 (the cost function is compiled for
 both call sizes first). float32, as in production (no x64). Run:
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.cloning import GAParams, clone_2d, clone_batch
+from granjax.cloning import GAParams, clone_2d, clone_stream
 from granjax.cloning.cost import population_cost_fn
 from granjax.cloning.ga2d import _CALL_SIZES, initial_control_points, polar_to_xy
 
@@ -64,7 +65,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--single", type=int, default=4, help="single clones to time")
-    parser.add_argument("--batch", type=int, default=32, help="targets in the lockstep batch (0: skip)")
+    parser.add_argument("--batch", type=int, default=32, help="targets of the lockstep stream (0: skip)")
+    parser.add_argument("--pool", type=int, default=64, help="GAs in lockstep at a time")
     parser.add_argument("--max-generations", type=int, default=500)
     args = parser.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
@@ -85,19 +87,24 @@ def main():
             gens.append(res.generations)
             ok.append(res.success)
             print(f"   target {tgt}: {walls[-1]:7.2f} s, {res.generations:3d} generations, "
-                  f"success {res.success}, {50 * (res.generations + 1) / walls[-1]:6.0f} evals/s")
+                  f"success {res.success}, {res.evaluations / walls[-1]:6.0f} evals/s "
+                  f"({res.evaluations} individuals evaluated)")
         w = np.asarray(walls)
         print(f"   per clone: median {np.median(w):.2f} s, p90 {np.percentile(w, 90):.2f} s; "
               f"per generation: {1e3 * w.sum() / (np.sum(gens) + len(gens)):.1f} ms; "
               f"{sum(ok)}/{len(ok)} succeeded")
     if args.batch:
         targets = grid_targets(args.batch, seed=3)
-        print(f"\n3. lockstep batch (clone_batch, {args.batch} targets over the grid)")
+        print(f"\n3. lockstep stream (clone_stream, {args.batch} targets over the grid, "
+              f"pool {args.pool})")
+        out = {}
         t0 = time.perf_counter()
-        res = clone_batch(targets, seeds=list(range(args.batch)), **kw)
+        clone_stream(targets, seeds=list(range(args.batch)), pool=args.pool,
+                     on_result=lambda k, r: out.__setitem__(k, r), **kw)
         wall = time.perf_counter() - t0
+        res = [out[k] for k in range(args.batch)]
         g = np.asarray([r.generations for r in res])
-        evals = 50 * np.sum(g + 1)
+        evals = sum(r.evaluations for r in res)
         print(f"   wall {wall:.1f} s = {wall / args.batch:.2f} s per clone; generations: median "
               f"{np.median(g):.0f}, max {g.max()}; {sum(r.success for r in res)}/{args.batch} succeeded; "
               f"{evals / wall:.0f} evals/s")

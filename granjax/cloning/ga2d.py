@@ -115,6 +115,8 @@ class CloneResult:
     outline: np.ndarray
     """[n_samples, 2] the grain outline (spline samples)."""
     params: GAParams
+    evaluations: int = 0
+    """individuals whose cost was computed (offspring untouched by variation keep theirs)."""
 
     def template(self, *, scale: float = 1.0, **kwargs):
         """The grain as a `GrainTemplates` (T = 1), outline scaled by ``scale``."""
@@ -253,6 +255,7 @@ class _Run:
         self.generations = -1  # the evaluation of the initial population makes it 0
         self.generations_before = generations_before  # of an earlier stage (refinement)
         self.wall = wall
+        self.evaluations = 0
         self.n_points = len(start_polar)
 
     @property
@@ -338,9 +341,10 @@ def _run_stream(runs, fn_of, pool: int, on_done, stop=None):
         work = np.asarray([len(t) for t in todo], dtype=np.float64)
         share = work / work.sum() if work.sum() > 0 else np.full(len(active), 1 / len(active))
         still = []
-        for r, prop, w in zip(active, proposals, share):
+        for r, prop, w, t in zip(active, proposals, share, todo):
             r.accept(prop)
             r.wall += dt * w
+            r.evaluations += len(t)
             if r.done:
                 follow = on_done(r)
                 if follow is not None:
@@ -423,8 +427,10 @@ def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, *
                               np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
             # The refined stage starts over with its own tolerance check, so
             # the coarse stage's final cost is dropped from its history.
-            return _Run(r.index, r.target, polar, fine, r.rng, r.history,
-                        generations_before=r.generations, wall=r.wall)
+            r2 = _Run(r.index, r.target, polar, fine, r.rng, r.history,
+                      generations_before=r.generations, wall=r.wall)
+            r2.evaluations = r.evaluations
+            return r2
         if on_result is not None:
             on_result(r.index, _result(r, targets[r.index], seeds[r.index], params))
         return None
@@ -441,7 +447,7 @@ def _result(r: _Run, target, seed, params: GAParams) -> CloneResult:
         generations=r.generations_before + r.generations,
         success=bool(r.history[-1] < r.params.tolerance and penalties == 0), seed=seed,
         wall_time_s=r.wall, control_points=polar_to_xy(np.asarray(list(r.best))),
-        outline=np.asarray(t["samples"]), params=params,
+        outline=np.asarray(t["samples"]), params=params, evaluations=r.evaluations,
     )
 
 

@@ -246,6 +246,10 @@ def test_stream_with_a_small_pool_equals_the_batch():
         np.testing.assert_array_equal(got[k].control_points, res.control_points)
         np.testing.assert_allclose(got[k].cost_history, res.cost_history, rtol=1e-12)
         assert got[k].wall_time_s > 0
+        # Generation 0 evaluates all 50; afterwards only changed offspring
+        # (~60 %), so the count lies strictly between one and all per generation.
+        g = got[k].generations
+        assert 50 + g < got[k].evaluations < 50 * (g + 1)
 
 
 def test_library_resumes_from_clones_finished_out_of_order(tmp_path):
