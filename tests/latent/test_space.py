@@ -123,3 +123,32 @@ def test_grain_area_and_inertia_gradients_match_finite_differences(space):
         # the decoder runs in float64 here, so 1e-5 relative (plus a floor) is generous
         np.testing.assert_allclose(jac[:, k], fd, rtol=1e-5, atol=1e-9 * float(jnp.abs(jac).max()))
     assert float(jnp.abs(jac).max()) > 0
+
+
+@pytest.mark.slow
+def test_a_decoded_grain_packs_in_the_engine(space):
+    # V4: a latent vector decodes to a template that the engine packs. 16
+    # copies of the decoded grain (z_L = 0, an ellipse-like grain ~2.8 m long
+    # at the thesis's 0.045 m pixels) rain into a 15 m box and come to rest.
+    from granjax.packing import Pluviation, pluviate
+
+    template, phys = space.to_template(np.zeros(4), pixel_size=0.045, n_nodes=48)
+    assert phys.physical
+    r = float(template.radius[0])
+    setup = Pluviation(spacing=2.2 * r, per_row=4, box_width=10 * r, box_height=None, speed=2.0,
+                       k_n=1e8, max_steps=30000, chunk=250, checkpoint_every=30000)
+    pk = pluviate(template, [16], seed=0, setup=setup)
+    assert pk.reached_rest
+    # At rest every grain is inside the box and the walls carry the weight:
+    # the vertical wall force equals the total weight within the rest
+    # criterion's unbalanced-force ratio (< 0.01, SPEC D6) plus the
+    # remaining kinetic energy's share (KE < 1e-4 N m̄ g R̄): 2 % allowed.
+    x = np.asarray(pk.state.x)
+    assert np.all((x > pk.box[0]) & (x < pk.box[1]))
+    weight = float(np.sum(np.asarray(template.mass)[np.asarray(pk.state.template)])) * 9.81
+    wall_fy = float(np.sum(np.asarray(pk.forces.wall_force)[..., 1]))
+    assert wall_fy == pytest.approx(weight, rel=0.02)
+    # A pile of 16 convex grains: contacts between grains exist (Z > 1.5 over
+    # all grains: each rests on at least one grain or the floor and most on two).
+    pairs = pk.touching_pairs()
+    assert 2 * len(pairs) / 16 > 1.5
