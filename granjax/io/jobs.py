@@ -106,6 +106,12 @@ def _resolve(target: str) -> JobSpec:
     return spec
 
 
+def _folder_base(spec: JobSpec) -> str:
+    """Run-folder prefix of a job: its name, or for ``package.module:attr`` the module's name."""
+    name = spec.name.split(":")[0].rsplit(".", 1)[-1] if ":" in spec.name else spec.name
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
 def get_job(name: str) -> JobSpec:
     """The job called ``name`` (registered, built in, or ``module:function``)."""
     if name in _REGISTRY:
@@ -290,7 +296,7 @@ def run_config(config: str | Path | None = None, *, out: str | Path = "runs",
         path = Path(config) if config is not None else default_config_path()
         job, spec, cfg = _resolve_config(path, overrides)
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-        run = create_run(out, name or f"{job.replace(':', '_').replace('.', '_')}-{stamp}", config=cfg,
+        run = create_run(out, name or f"{_folder_base(spec)}-{stamp}", config=cfg,
                          job=job, seed=getattr(cfg, "seed", None), argv=argv)
         run.update_record(config_file=str(path), overrides=overrides)
     prog = progress if isinstance(progress, Progress) else Progress(job, enabled=bool(progress))
