@@ -3,13 +3,14 @@
 Public API: `State`, `Params` (`make_params`), `init_state`, `step`, `run`,
 `remove`, `contact_forces`, `kinetic_energy`, `grain_stress` / `average_stress`
 (Love–Weber, D7); contact lists `Contacts` /
-`BroadPhase`; walls under `granjax.dem.walls`. See the module docstrings of
+`BroadPhase`; walls under `granjax.dem.walls`; periodic boundaries with
+`make_params(..., period=..., origin=...)` (minimum image; `granjax.dem.periodic`). See the module docstrings of
 `contact` (detection, action–reaction, history), `laws` (traction law,
 restitution → damping map, tangential spring), `integrate` (frames, Verlet,
 3D splitting rotation), `step` and `run` (driver, rest, overflow).
 """
 
-from granjax.dem import walls
+from granjax.dem import periodic, walls
 from granjax.dem.contact import BroadPhase, Contacts
 from granjax.dem.run import RunInfo, run, unbalanced_force_ratio
 from granjax.dem.state import Params, State, init_state, kinetic_energy, make_params, momentum, remove
@@ -20,5 +21,5 @@ __all__ = [
     "BroadPhase", "ContactForces", "Contacts", "Params", "RunInfo", "State", "average_stress",
     "contact_forces", "grain_stress",
     "critical_dt", "energy", "init_state", "kinetic_energy", "make_params", "momentum", "remove",
-    "refresh_forces", "run", "step", "unbalanced_force_ratio", "walls",
+    "periodic", "refresh_forces", "run", "step", "unbalanced_force_ratio", "walls",
 ]

@@ -24,6 +24,12 @@ traction × weight sum; the pair force is computed once and applied +F to i and
 the penetration), so linear and angular momentum are conserved to round-off.
 Reductions are ``segment_sum`` over the sorted survivor → pair keys.
 
+Periodic boundaries (`granjax.dem.periodic`, ``Params.period``): the jax-md list
+runs on positions wrapped into the periodic cell with a minimum-image metric on the
+periodic axes, and every pair quantity uses the image of j nearest i, x_j + s_ij, with
+the per-pair image shift s_ij computed once per evaluation (`pair_shift`) and carried
+in `PairGeometry.shift`. Non-periodic axes are untouched (s = 0 exactly there).
+
 Tangential history: ``ft`` [P, d] per pair slot (spring force on i) and
 ``wall_ft`` [N, W, d]; carried over by matching (i, j) keys (sorted keys +
 ``searchsorted``) when the list is rebuilt. Extension point for bonds (D9):
@@ -44,6 +50,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from granjax.dem import laws
+from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import cross, rotation_matrix
 
@@ -102,6 +109,7 @@ class PairGeometry:
     torque_j: jnp.ndarray  # same on j (zero for walls)
     energy: jnp.ndarray    # [...] elastic energy, J
     n_nodes: jnp.ndarray   # [] culled-in nodes (grain–grain only)
+    shift: Any = None      # [P, d] image shift s: j acts from x_j + s (grain–grain; None: walls)
 
 
 # ------------------------------------------------------------------------------ lookup
@@ -170,14 +178,17 @@ def _template_nodes(templates, tidx):
 
 
 # ------------------------------------------------------------------------------ broad phase
-def _prune_pairs(x, active, radius, cand, skin, capacity: int):
-    """Candidate (i, j) [2, C] from jax-md → sorted pair list [capacity, 2] and the count needed."""
+def _prune_pairs(x, active, radius, cand, skin, capacity: int, period=None):
+    """Candidate (i, j) [2, C] from jax-md → sorted pair list [capacity, 2] and the count needed.
+
+    With periodic axes the bounding-sphere test uses the minimum-image distance.
+    """
     n = x.shape[0]
     i, j = cand[0], cand[1]
     ok = (i < n) & (j < n)
     ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
     lo, hi = jnp.minimum(ic, jc), jnp.maximum(ic, jc)
-    dx = x[hi] - x[lo]
+    dx = periodic_mod.min_image(x[hi] - x[lo], period)
     reach = radius[lo] + radius[hi] + skin
     ok = ok & (lo != hi) & active[lo] & active[hi] & (jnp.sum(dx * dx, -1) < reach * reach)
     big = jnp.asarray(n, jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
@@ -189,6 +200,21 @@ def _prune_pairs(x, active, radius, cand, skin, capacity: int):
     valid = key < big * big
     pairs = jnp.stack([jnp.where(valid, key // big, n), jnp.where(valid, key % big, n)], 1)
     return pairs.astype(jnp.int32), needed
+
+
+def pair_shift(x, pairs, period):
+    """[P, d] image shift s of every listed pair: x_j + s is the image of j nearest x_i.
+
+    Exactly 0 on non-periodic axes (and everywhere for period None); padding rows give 0.
+    The one place where the image of a pair is chosen: `narrow_phase` stores it in
+    `PairGeometry.shift`, and the step, the contact forces and the stresses use that.
+    """
+    n = x.shape[0]
+    if period is None:
+        return jnp.zeros((pairs.shape[0], x.shape[1]), x.dtype)
+    xi = x[jnp.minimum(pairs[:, 0], n - 1)]
+    xj = x[jnp.minimum(pairs[:, 1], n - 1)]
+    return periodic_mod.image_shift(xj - xi, period)
 
 
 def _pair_keys(pairs, n):
@@ -208,13 +234,15 @@ def carry_history(new_pairs, old_pairs, old_ft, n):
 
 
 @functools.lru_cache(maxsize=64)
-def _neighbor_fns(box: tuple, cutoff: float, x64: bool):
-    """jax-md neighbour-list functions for a cell box and cutoff, cached: equal boxes give the
-    same function objects, so a compiled chunk that carries the list is reused across runs.
-    The dict holds the cell-list functions of each cell capacity (see `BroadPhase._allocate`)."""
-    from jax_md import partition, space
+def _neighbor_fns(box: tuple, cutoff: float, x64: bool, period: tuple | None = None):
+    """jax-md neighbour-list functions for a cell box, cutoff and period, cached: equal boxes
+    give the same function objects, so a compiled chunk that carries the list is reused across
+    runs. The dict holds the cell-list functions of each cell capacity (see
+    `BroadPhase._allocate`). The metric is free space, or the minimum image on the periodic
+    axes of ``period`` (whose cell-box side is then the period itself)."""
+    from jax_md import partition
 
-    displacement, _ = space.free()
+    displacement = periodic_mod.displacement_fn(period)
     fns = partition.neighbor_list(displacement, jnp.asarray(box), cutoff, dr_threshold=0.0,
                                   capacity_multiplier=1.5, format=partition.OrderedSparse)
     return fns, jax.jit(fns.update), {}
@@ -234,6 +262,12 @@ class BroadPhase:
     leaves the list unchanged and reports failure when anything would need a
     reallocation (a full jax-md or pair buffer, a grain outside the cell box),
     which the host then does with ``build``.
+
+    Periodic axes (``params.period``, taken at the first ``build``): the cell box is
+    the periodic cell there (lower corner ``params.origin``, side L_a), jax-md gets
+    the positions wrapped into it and measures distances by minimum image, so grains
+    never leave the cell box along those axes. L_a ≥ 3 × cutoff is required (jax-md's
+    periodic cell list needs ≥ 3 cells per axis; the minimum image needs L_a > 2 cutoff).
     """
 
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
@@ -256,9 +290,40 @@ class BroadPhase:
         self.domain = None if domain is None else (np.asarray(domain[0], float),
                                                    np.asarray(domain[1], float))
         self.reallocations = []
-        self._prune = jax.jit(_prune_pairs, static_argnames=("capacity",))
-        self._count_nodes = jax.jit(count_culled_nodes, static_argnames=("smooth_margin",))
+        self.period = None
+        self.origin = None
+        self._periodic_set = False
+        self._prune = jax.jit(_prune_pairs, static_argnames=("capacity", "period"))
+        self._count_nodes = jax.jit(count_culled_nodes, static_argnames=("smooth_margin", "period"))
         self._count_walls = jax.jit(count_wall_candidates)
+
+    def _set_period(self, params, dim: int):
+        """Adopt ``params.period`` / ``origin`` (validated against the cutoff); a change reallocates."""
+        period, origin = params.period, params.origin
+        if self._periodic_set and (period, origin) == (self.period, self.origin):
+            return
+        if period is not None:
+            if len(period) != dim:
+                raise ValueError(f"params.period has {len(period)} entries but the grains are "
+                                 f"{dim}-D")
+            for a, length in enumerate(period):
+                if length > 0 and not length >= 3.0 * self.cutoff:
+                    raise ValueError(
+                        f"period along axis {a} is {length:.6g} m but must be >= 3 × the broad-"
+                        f"phase cutoff (2 r_max + skin = 2 × {self.r_max:.6g} + {self.skin:.6g} "
+                        f"= {self.cutoff:.6g} m), i.e. >= {3.0 * self.cutoff:.6g} m: jax-md's "
+                        "periodic cell list needs 3 cells per axis and the minimum image needs "
+                        "L > 2 cutoffs (use a larger period, a smaller skin or smaller grains)")
+            periodic_mod.check_walls(params.walls, period)
+        if self._periodic_set and self._fns is not None:
+            self._fns = None  # a new cell box and metric
+            self.reallocations.append(("period", self.period, period))
+        self.period, self.origin = period, origin
+        self._periodic_set = True
+
+    def _periodic_mask(self, d: int):
+        return (periodic_mod.periodic_axes(self.period) if self.period is not None
+                else np.zeros(d, bool))
 
     def _allocate(self, x):
         lo = x.min(0) - self.cutoff
@@ -267,10 +332,18 @@ class BroadPhase:
             lo = np.fmin(lo, self.domain[0] - self.cutoff)  # fmin: NaN = no bound on that axis
             hi = np.fmax(hi, self.domain[1] + self.cutoff)
         box = hi - lo
+        # Non-periodic axes: the box covers the grains plus a cutoff (≥ 3.5 cutoffs, ≥ 3 cells).
+        # jax-md's cell hash wraps there too, but the metric is free space on those axes, so a
+        # wrapped-around candidate is dropped by its true distance: no false neighbour.
         box = np.maximum(box, 3.5 * self.cutoff)
+        per = self._periodic_mask(x.shape[1])
+        if per.any():  # periodic axes: the cell box is the periodic cell
+            lo = np.where(per, np.asarray(self.origin), lo)
+            box = np.where(per, np.asarray(self.period), box)
         self._lo, self._box = jnp.asarray(lo), jnp.asarray(box)
         self._fns, self._update, cell_fns = _neighbor_fns(tuple(float(b) for b in box), self.cutoff,
-                                                  bool(jax.config.jax_enable_x64))
+                                                          bool(jax.config.jax_enable_x64),
+                                                          self.period)
         # Room for a dense packing from the start (a gas has few neighbours; growing the
         # list later costs a retrace of the compiled chunk that carries it): cells of side
         # `cutoff` hold up to φ·cutoff^d / V_min grains; the list holds ~½ N φ (cutoff/r̄)^d
@@ -281,7 +354,7 @@ class BroadPhase:
         v_min = float(np.min(np.asarray(self.templates.volume)))
         per_cell = int(math.ceil(1.5 * phi_max * self.cutoff ** d / v_min))
         dense = 0.5 * x.shape[0] * 1.5 * phi_max * (self.cutoff / float(np.mean(radius))) ** d
-        nbrs = self._fns.allocate(x - self._lo, extra_capacity=per_cell)
+        nbrs = self._fns.allocate(self._cell_pos(x), extra_capacity=per_cell)
         # jax-md makes new (equivalent) cell-list functions at every allocation; reuse the
         # first ones of this box so equal-capacity lists are equal pytrees (no retrace).
         key = nbrs.cell_list_capacity
@@ -290,20 +363,26 @@ class BroadPhase:
             # (a shifted reference position forces the update to rebuild at the new size)
             nbrs = dataclasses.replace(nbrs, max_occupancy=int(math.ceil(dense)),
                                        reference_position=nbrs.reference_position + self.cutoff)
-            nbrs = self._update(jnp.asarray(x) - self._lo, nbrs)
+            nbrs = self._update(self._cell_pos(x), nbrs)
         self._nbrs = nbrs
+
+    def _cell_pos(self, x):
+        """Positions for jax-md: x − lo, wrapped into [0, L) along the periodic axes."""
+        return periodic_mod.to_cell(jnp.asarray(x), self._lo, self.period)
 
     def candidates(self, x):
         xs = np.asarray(x)
         if self._fns is None:
             self._allocate(xs)
             return self._nbrs.idx
-        if np.any(xs < np.asarray(self._lo)) or np.any(xs >= np.asarray(self._lo + self._box)):
+        per = self._periodic_mask(xs.shape[1])  # periodic axes: never outside the cell box
+        out = (xs < np.asarray(self._lo)) | (xs >= np.asarray(self._lo + self._box))
+        if np.any(out & ~per):
             old = self._nbrs.idx.shape[1]
             self._allocate(xs)  # a new cell box (a compiled chunk that carries the list retraces)
             self.reallocations.append(("cell box", old, self._nbrs.idx.shape[1]))
             return self._nbrs.idx
-        nbrs = self._update(jnp.asarray(x) - self._lo, self._nbrs)
+        nbrs = self._update(self._cell_pos(x), self._nbrs)
         if bool(nbrs.did_buffer_overflow):
             old = self._nbrs.idx.shape[1]
             self._allocate(xs)
@@ -319,14 +398,18 @@ class BroadPhase:
         n = state.n_grains
         if self.domain is None and params.walls.n_walls:
             self.domain = wall_domain(params.walls)
+        self._set_period(params, state.dim)
+        period = self.period
         radius = self.templates.radius[state.template]
         cand = self.candidates(state.x)
         cap = self.capacity
         if cap is None:
-            _, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=1)
+            _, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=1,
+                                    period=period)
             cap = max(int(math.ceil(1.25 * int(needed))) + 2, state.dim * n if n > 1 else 1)
             self.capacity = cap
-        pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap)
+        pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
+                                    period=period)
         if int(needed) > cap:
             new_cap = int(math.ceil(1.25 * int(needed))) + 8
             print(f"[granjax.dem] contact list overflow: {int(needed)} pairs needed, capacity "
@@ -334,7 +417,7 @@ class BroadPhase:
             self.reallocations.append(("pairs", cap, new_cap))
             self.capacity = cap = new_cap
             pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin,
-                                        capacity=cap)
+                                        capacity=cap, period=period)
         d = state.dim
         w = params.walls.n_walls
         if old is not None and old.pairs.shape[0] > 0:
@@ -345,7 +428,8 @@ class BroadPhase:
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
         if self.node_capacity is None:
-            cnt = int(self._count_nodes(state, pairs, self.templates, smooth_margin=margin))
+            cnt = int(self._count_nodes(state, pairs, self.templates, smooth_margin=margin,
+                                        period=period))
             self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
         if self.wall_capacity is None:
             # grain–wall pairs within reach now or after a skin's motion, with room to grow
@@ -413,7 +497,7 @@ def wall_domain(walls):
     return np.where(ok, lo, np.nan), np.where(ok, hi, np.nan)
 
 
-def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius):
+def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius, period=None):
     """The contact-list rebuild of `BroadPhase.build` inside a compiled chunk (pure, jittable).
 
     Returns (contacts, nbrs, ok). On ``ok`` the list is rebuilt at ``state.x``
@@ -421,14 +505,20 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius):
     jax-md buffer or the pair capacity would overflow, or an active grain left
     the cell box) both are returned unchanged and the host must rebuild.
     ``n_nodes_needed`` / ``n_walls_needed`` keep their maxima since the last
-    host build (a conservative overflow check).
+    host build (a conservative overflow check). ``period`` (static, =
+    ``params.period``): along periodic axes the positions are wrapped into the
+    cell box for jax-md, so a grain never leaves it there.
     """
     x = state.x
     n = x.shape[0]
-    inside = jnp.all(jnp.where(state.active[:, None], (x >= lo) & (x < hi), True))
-    nb = nbrs.update(x - lo)
+    box_ok = (x >= lo) & (x < hi)
+    if period is not None:
+        box_ok = box_ok | jnp.asarray(periodic_mod.periodic_axes(period))
+    inside = jnp.all(jnp.where(state.active[:, None], box_ok, True))
+    nb = nbrs.update(periodic_mod.to_cell(x, lo, period))
     cap = contacts.capacity
-    pairs, needed = _prune_pairs(x, state.active, radius, nb.idx, contacts.skin, capacity=cap)
+    pairs, needed = _prune_pairs(x, state.active, radius, nb.idx, contacts.skin, capacity=cap,
+                                 period=period)
     ok = inside & (jnp.asarray(nb.did_buffer_overflow) == 0) & (needed <= cap)
     ft = carry_history(pairs, contacts.pairs, contacts.ft, n)
     new = contacts.replace(pairs=pairs, ft=ft, x_ref=x, n_pairs_needed=needed.astype(jnp.int32),
@@ -438,12 +528,13 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius):
 
 
 # ------------------------------------------------------------------------------ narrow phase
-def _query_nodes(state, pairs, templates, frames, margin):
+def _query_nodes(state, pairs, templates, frames, margin, shift=None):
     """Culling mask [P, 2, M] of the nodes of both directions (cheap, in the query's body frame).
 
     A node p of the query grain q can only be inside the host h if it lies within the
     host's bounding radius of h's centroid: |p − d|² < (r_h + margin)² with
-    d = R_qᵀ (x_h − x_q), one dot product per node; the full transforms are done for
+    d = R_qᵀ (x_h − x_q), one dot product per node (periodic: j at its image x_j + s,
+    so x_h − x_q gains +s for (q, h) = (i, j) and −s for (j, i)); the full transforms are done for
     the survivors only (after compaction). (A second test against the host's body-frame
     box, d² products per node, was tried and removed: with the node buffer's size fixed
     it made the step 1.6× slower in 2D and 2.4× in 3D; docs/benchmarks.md.)
@@ -457,7 +548,10 @@ def _query_nodes(state, pairs, templates, frames, margin):
     hgr = jnp.stack([jc, ic], 1)  # host grain
     tq, th = state.template[q], state.template[hgr]
     nodes, weight, nmask = _template_nodes(templates, tq)
-    dvec = jnp.einsum("pkba,pkb->pka", frames[q], state.x[hgr] - state.x[q])  # [P, 2, d]
+    rel = state.x[hgr] - state.x[q]  # [P, 2, d]
+    if shift is not None:  # periodic: the image of j nearest i
+        rel = rel + jnp.stack([shift, -shift], 1)
+    dvec = jnp.einsum("pkba,pkb->pka", frames[q], rel)  # [P, 2, d]
     reach = templates.radius[th] + margin
     lim = reach * reach - jnp.sum(dvec * dvec, -1)  # [P, 2]
     node_sq = jnp.sum(nodes * nodes, -1)
@@ -466,17 +560,26 @@ def _query_nodes(state, pairs, templates, frames, margin):
     return q, hgr, th, tq, weight, mask
 
 
-def count_culled_nodes(state, pairs, templates, smooth_margin: float = 0.0):
+def count_culled_nodes(state, pairs, templates, smooth_margin: float = 0.0, period=None):
     """Number of nodes that survive the narrow phase's culling (sizes the node buffer)."""
-    *_, mask = _query_nodes(state, pairs, templates, _frames(state), smooth_margin)
+    shift = None if period is None else pair_shift(state.x, pairs, period)
+    *_, mask = _query_nodes(state, pairs, templates, _frames(state), smooth_margin, shift)
     return jnp.sum(mask)
 
 
 def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
-    """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2)."""
+    """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2).
+
+    Periodic axes: j is taken at its image nearest i, x_j + s (s = `pair_shift`, returned
+    in ``shift``): both directions' transforms, the contact points (near x_i) and the
+    torque arms of j use it.
+    """
     frames = _frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
-    q, hgr, th, tq, weight, mask = _query_nodes(state, contacts.pairs, templates, frames, margin)
+    periodic = params.period is not None
+    shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
+    q, hgr, th, tq, weight, mask = _query_nodes(state, contacts.pairs, templates, frames, margin,
+                                                shift if periodic else None)
     p, _, m = mask.shape
     d = state.dim
     total = p * 2 * m
@@ -497,8 +600,13 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         p_s = templates.nodes[0][node]
     else:
         p_s = templates.nodes[tq.reshape(-1)[slot], node]
-    x_s = state.x[query] + jnp.einsum("sab,sb->sa", frames[query], p_s)
-    y_s = jnp.einsum("sba,sb->sa", frames[host], x_s - state.x[host])
+    x_q, x_h = state.x[query], state.x[host]
+    if periodic:  # grain j sits at x_j + s: it is the query of direction 1, the host of 0
+        s_p = shift[pair]
+        x_q = x_q + jnp.where((direction == 1)[:, None], s_p, 0.0)
+        x_h = x_h + jnp.where((direction == 0)[:, None], s_p, 0.0)
+    x_s = x_q + jnp.einsum("sab,sb->sa", frames[query], p_s)
+    y_s = jnp.einsum("sba,sb->sa", frames[host], x_s - x_h)
     if templates.n_templates == 1:
         phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
     else:
@@ -510,6 +618,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     sign = jnp.where(direction == 0, 1.0, -1.0)[:, None]
     xi = state.x[contacts.pairs[:, 0].clip(0, state.n_grains - 1)]
     xj = state.x[contacts.pairs[:, 1].clip(0, state.n_grains - 1)]
+    if periodic:
+        xj = xj + shift  # the image of j nearest i
     seg = lambda v: jax.ops.segment_sum(v, pair, num_segments=p, indices_are_sorted=True)
     if params.law == "node":
         t, dtdp, e_dens = laws.traction(pen, params.k_n, params.hertz_exponent)
@@ -553,7 +663,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         k_eff = jnp.where(has, params.k_n, 0.0)
         energy = 0.5 * params.k_n * delta * delta
     return PairGeometry(f_el=f_el, k_eff=k_eff, delta=delta, point=point, torque_i=ti,
-                        torque_j=tj, energy=energy, n_nodes=count)
+                        torque_j=tj, energy=energy, n_nodes=count, shift=shift)
 
 
 def _wall_reach(state, templates, walls, margin):

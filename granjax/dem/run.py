@@ -68,7 +68,8 @@ def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
         if rebuild is not None:
             want = c.stale & ~c.overflow & ~blocked & (done < limit)
             c, nb, ok = jax.lax.cond(
-                want, lambda a: device_rebuild(*a, rebuild[1], rebuild[2], radius),
+                want, lambda a: device_rebuild(*a, rebuild[1], rebuild[2], radius,
+                                               period=params.period),
                 lambda a: (a[1], a[2], jnp.ones((), bool)), (s, c, nb))
             blocked = blocked | ~ok
             rebuilt = rebuilt + (want & ok).astype(jnp.int32)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import world_angular_velocity
 
@@ -92,6 +93,11 @@ class Params:
     """C¹ Catmull-Rom level-set interpolation (for gradients)."""
     smooth_eps: float = struct.field(pytree_node=False, default=0.0)
     """softplus smoothing length of the contact activation, m (0: hard max(−Φ, 0))."""
+    period: tuple | None = struct.field(pytree_node=False, default=None)
+    """per axis the period L_a of a periodic box, m (0.0: that axis is not periodic); None: no
+    periodic axis. Positions are not wrapped; pairs use the minimum image (`dem.periodic`)."""
+    origin: tuple | None = struct.field(pytree_node=False, default=None)
+    """[d] lower corner of the periodic cell, m (None when nothing is periodic)."""
 
     @property
     def dim(self) -> int:
@@ -103,8 +109,16 @@ def make_params(dim: int, *, dt: float, k_n: float, k_s: float | None = None, mu
                 global_damping: float = 0.0, local_damping: float = 0.0, gravity=None,
                 walls: walls_mod.Walls | None = None, law: str = "node",
                 hertz_exponent: float = 1.0, smooth: bool = False,
-                smooth_eps: float = 0.0) -> Params:
-    """Validated `Params` (units on each field of `Params`); gravity defaults to −9.81 along the last axis."""
+                smooth_eps: float = 0.0, period=None, origin=None) -> Params:
+    """Validated `Params` (units on each field of `Params`); gravity defaults to −9.81 along the last axis.
+
+    Periodic boundaries: ``period`` = a scalar L (every axis periodic) or one entry per axis
+    (the period, m; 0 or None: not periodic), e.g. ``period=(0.2, None)`` for a strip periodic
+    in x over a floor; ``origin`` = the periodic cell's lower corner (default 0). Walls must
+    be invariant along the periodic axes (`periodic.check_walls`: e.g. no plane normal to a
+    periodic axis). The lower bound L_a ≥ 3 × (2 r_max + skin) depends on the templates and
+    the skin and is checked when the contact list is built (`BroadPhase.build`).
+    """
     if dim not in (2, 3):
         raise ValueError(f"dim must be 2 or 3, got {dim}")
 
@@ -140,12 +154,14 @@ def make_params(dim: int, *, dt: float, k_n: float, k_s: float | None = None, mu
     walls = walls_mod.none(dim) if walls is None else walls
     if walls.point.shape[-1] != dim:
         raise ValueError(f"walls are {walls.point.shape[-1]}-D but dim = {dim}")
+    period, origin = periodic_mod.normalize(period, origin, dim)
+    periodic_mod.check_walls(walls, period)
     f = lambda v: jnp.asarray(v, dtype=float)
     return Params(dt=f(dt), k_n=f(k_n), k_s=f(k_s), mu=f(mu), mu_wall=f(mu_wall), e_n=f(e_n),
                   e_t=f(e_t), global_damping=f(global_damping), local_damping=f(local_damping),
                   gravity=jnp.asarray(g, dtype=float), walls=walls, law=law,
                   hertz_exponent=float(hertz_exponent), smooth=bool(smooth),
-                  smooth_eps=float(smooth_eps))
+                  smooth_eps=float(smooth_eps), period=period, origin=origin)
 
 
 def init_state(x, templates, *, orientation=None, template=None, v=None, w=None,
@@ -220,7 +236,13 @@ def kinetic_energy(state: State, templates) -> jnp.ndarray:
 
 
 def momentum(state: State, templates):
-    """(linear momentum [d], angular momentum about the origin: scalar (2D) or [3] (3D))."""
+    """(linear momentum [d], angular momentum about the origin: scalar (2D) or [3] (3D)).
+
+    With periodic axes the angular momentum is taken with the unwrapped positions as they
+    are; a pair acting across the boundary changes it by s × F (s its image shift), as it
+    should under periodic boundaries: only the linear momentum is conserved there (for an
+    isolated pair, unfold j to the image nearest i to see L conserved).
+    """
     m = templates.mass[state.template]
     inertia = templates.inertia[state.template]
     act = state.active

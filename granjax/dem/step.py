@@ -49,6 +49,7 @@ class ContactForces:
     wall_touching: jnp.ndarray  # [N, W] bool
     grain_normal: jnp.ndarray   # [N] F^n_i = Σ_j |F^n_ij| (grain–grain and walls), N
     elastic_energy: jnp.ndarray  # [] J
+    shift: jnp.ndarray = None   # [P, d] image shift: j acts from x_j + shift (0 if not periodic)
 
 
 def _masses(state, templates):
@@ -79,9 +80,11 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         zt = jnp.zeros((npair,) + (() if d == 2 else (3,)), state.x.dtype)
         zd = jnp.zeros((npair, d), state.x.dtype)
         g = PairGeometry(f_el=zd, k_eff=z, delta=z, point=zd, torque_i=zt, torque_j=zt,
-                         energy=z, n_nodes=jnp.zeros((), jnp.int32))
+                         energy=z, n_nodes=jnp.zeros((), jnp.int32), shift=zd)
+    # periodic axes: j acts from its image nearest i (the narrow phase's per-pair shift)
+    xj = state.x[jc] if params.period is None else state.x[jc] + g.shift
     vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
-    vj = state.v[jc] + omega_cross(w_world[jc], g.point - state.x[jc])
+    vj = state.v[jc] + omega_cross(w_world[jc], g.point - xj)
     inv_sum = inv_m[ic] + inv_m[jc]
     m_eff = jnp.where(inv_sum > 0, 1.0 / jnp.where(inv_sum > 0, inv_sum, 1.0), 0.0)
     f_pair, ft, fn, fts = jax.vmap(lambda *a: laws.pair_law(*a, mu=params.mu, **law))(
@@ -89,7 +92,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     f_pair = jnp.where(valid[:, None], f_pair, 0.0)
     extra = f_pair - g.f_el
     t_i = g.torque_i + cross(g.point - state.x[ic], extra)
-    t_j = g.torque_j + cross(g.point - state.x[jc], -extra)
+    t_j = g.torque_j + cross(g.point - xj, -extra)
     force = (jax.ops.segment_sum(f_pair, ic, num_segments=n, indices_are_sorted=True)
              - jax.ops.segment_sum(f_pair, jc, num_segments=n))
     torque = (jax.ops.segment_sum(t_i, ic, num_segments=n, indices_are_sorted=True)
@@ -138,7 +141,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_point=wg.point if wg is not None else jnp.zeros((n, 0, d), state.x.dtype),
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
-        elastic_energy=g.energy.sum() + e_wall)
+        elastic_energy=g.energy.sum() + e_wall, shift=g.shift)
     return force, torque, ft, wft, (g.n_nodes, n_walls), out
 
 
@@ -178,6 +181,8 @@ def step(state: State, contacts: Contacts, templates, params: Params):
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
     w1 = jnp.where(mob_w, w1, 0.0)
+    # Unwrapped positions (periodic axes included: the state is never wrapped), so the
+    # displacement since the build is the true one even for a grain that crossed the cell.
     moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
     contacts = contacts.replace(
         ft=ft, wall_ft=wft, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),

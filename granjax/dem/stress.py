@@ -9,7 +9,8 @@ the mean stress inside a rigid grain in equilibrium (Love 1927; Weber 1966).
 The average over a set S of grains in a region of volume V (e.g. the RVE, with
 V = Σ V_i / φ) is σ̄ = (1 / V) Σ_{i∈S} V_i σ_i. Sign convention: tension
 positive (mechanics), so a compressed packing has negative diagonal entries;
-the pressure is p = −tr σ / d. The tensor is returned unsymmetrised: its
+the pressure is p = −tr σ / d. Periodic axes: the branch vector of j is taken from
+its image nearest i (x_c − x_j − s, with the pair's image shift ``forces.shift``). The tensor is returned unsymmetrised: its
 antisymmetric part is the grain's unbalanced contact moment / V_i, which is
 ≈ 0 at rest (a check of equilibrium).
 """
@@ -31,7 +32,10 @@ def grain_stress(state, forces: ContactForces, templates) -> jnp.ndarray:
     j = jnp.minimum(pairs[:, 1], n - 1)
     f = forces.force  # on i; −f on j, both at the contact point
     ti = jnp.where(valid, (forces.point - state.x[i])[:, :, None] * f[:, None, :], 0.0)
-    tj = jnp.where(valid, (forces.point - state.x[j])[:, :, None] * (-f)[:, None, :], 0.0)
+    arm_j = forces.point - state.x[j]
+    if forces.shift is not None:  # periodic: j's image nearest i (exactly 0 elsewhere)
+        arm_j = arm_j - forces.shift
+    tj = jnp.where(valid, arm_j[:, :, None] * (-f)[:, None, :], 0.0)
     s = (jax.ops.segment_sum(ti, i, num_segments=n, indices_are_sorted=True)
          + jax.ops.segment_sum(tj, j, num_segments=n))
     if forces.wall_force.shape[1]:
