@@ -103,11 +103,16 @@ def plot_maps(path, axes, phi, z):
     from granjax.viz import plot_map
 
     Rs, Cs, As = axes
-    fig, panels = plt.subplots(2, len(Cs), squeeze=False, figsize=(4.2 * len(Cs), 7.0))
-    for j in range(len(Cs)):
-        for row, (vals, label) in enumerate(((phi, "φ"), (z, "Z"))):
-            plot_map(panels[row, j], vals[:, j, :].T, x=Rs, y=As, label=label, xlabel="R", ylabel="A",
-                     annotate=True, title=f"C = {Cs[j]:.2f}")
+    # Columns: the convexities that hold packed points (all of them when none does); one
+    # colour range per row, shared by its panels, so the columns compare.
+    cols = [j for j in range(len(Cs)) if np.isfinite(phi[:, j, :]).any()] or list(range(len(Cs)))
+    fig, panels = plt.subplots(2, len(cols), squeeze=False, figsize=(4.2 * len(cols) + 0.6, 7.0))
+    for row, (vals, label) in enumerate(((phi, "φ"), (z, "Z"))):
+        fin = vals[np.isfinite(vals)]
+        lo, hi = (float(fin.min()), float(fin.max())) if fin.size else (None, None)
+        for c, j in enumerate(cols):
+            plot_map(panels[row, c], vals[:, j, :].T, x=Rs, y=As, label=label, xlabel="R", ylabel="A",
+                     annotate=True, title=f"C = {Cs[j]:.2f}", vmin=lo, vmax=hi)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)

@@ -168,12 +168,14 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
 
 
 def plot_map(target, values, *, x=None, y=None, label: str = "φ", xlabel: str = "", ylabel: str = "",
-             cmap: str = "viridis", annotate: bool = False, title: str | None = None, figsize=(6.0, 5.0)):
+             cmap: str = "viridis", annotate: bool = False, title: str | None = None, figsize=(6.0, 5.0),
+             vmin: float | None = None, vmax: float | None = None):
     """A φ or Z map over a 2-parameter grid (figs 5.5, 5.7); NaN cells (unreachable) stay blank.
 
     Args:
       values: [ny, nx] grid values. x: [nx] and y: [ny] grid coordinates (default indices).
       annotate: write each value in its cell.
+      vmin, vmax: colour range (default: the finite values' range), e.g. shared by panels.
     """
     ax, path = _target(target, figsize)
     v = np.asarray(values, dtype=np.float64)
@@ -183,7 +185,7 @@ def plot_map(target, values, *, x=None, y=None, label: str = "φ", xlabel: str =
     ys = np.arange(v.shape[0], dtype=float) if y is None else np.asarray(y, float)
     if xs.shape != (v.shape[1],) or ys.shape != (v.shape[0],):
         raise ValueError(f"x must be [{v.shape[1]}] and y [{v.shape[0]}], got {xs.shape} and {ys.shape}")
-    mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(v), cmap=cmap, shading="nearest")
+    mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(v), cmap=cmap, shading="nearest", vmin=vmin, vmax=vmax)
     ax.figure.colorbar(mesh, ax=ax, label=label)
     if annotate:
         for j in range(v.shape[0]):
