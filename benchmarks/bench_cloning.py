@@ -10,7 +10,12 @@ Prints the device, then
    median and 90th-percentile wall time per clone, generations used;
 3. a stream of lockstep GAs (`clone_stream`, at most ``--pool`` at a time,
    refilled as GAs finish — what `clone_library` and the sweep use) over
-   targets spread over the grid: wall time per clone, evaluations per second.
+   targets spread over the grid: wall time per clone, evaluations per second;
+4. ``--library N``: the library builder (`clone_library`) on N targets of
+   the sweep grid (one of every ``324 // N``-th point, the sweep's order),
+   first in one process, then with ``--workers`` spawned processes, in the
+   same command: wall time each (worker start-up and compile included),
+   clones per hour and the speed-up; the two libraries must be equal.
 
 Compile time is excluded from 2 and 3 (the cost function is compiled for
 both call sizes first). float32, as in production (no x64). Run:
@@ -26,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.cloning import GAParams, clone_2d, clone_stream
+from granjax.cloning import GAParams, clone_2d, clone_library, clone_stream
 from granjax.cloning.cost import population_cost_fn
 from granjax.cloning.ga2d import _CALL_SIZES, initial_control_points, polar_to_xy
 
@@ -68,6 +73,9 @@ def main():
     parser.add_argument("--batch", type=int, default=32, help="targets of the lockstep stream (0: skip)")
     parser.add_argument("--pool", type=int, default=64, help="GAs in lockstep at a time")
     parser.add_argument("--max-generations", type=int, default=500)
+    parser.add_argument("--library", type=int, default=0,
+                        help="targets for the one-process vs multi-process library builder (0: skip)")
+    parser.add_argument("--workers", type=int, default=2, help="processes of the library builder")
     args = parser.parse_args()
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
           f"{len(jax.devices())} device(s), float32")
@@ -110,6 +118,33 @@ def main():
               f"{evals / wall:.0f} evals/s")
         print(f"   3,240 clones (the thesis sweep) at this rate: ~{3240 * wall / args.batch / 3600:.1f} h "
               "(depends on the share of unreachable targets, which run all generations)")
+    if args.library:
+        bench_library(args.library, args.workers, args.pool, kw)
+
+
+def bench_library(n: int, workers: int, pool: int, kw: dict):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's experiments/
+    from experiments.rca_sweep import RCASweepConfig, sweep_targets
+
+    _, grid, _ = sweep_targets(RCASweepConfig(realisations=1))
+    step = max(1, len(grid) // n)
+    targets = [tuple(map(float, t)) for t in grid[::step][:n]]
+    print(f"\n4. library builder (clone_library, {len(targets)} sweep targets, every {step}th "
+          f"point, pool {pool} per process)")
+    libs, walls = [], []
+    for w in (1, workers):
+        t0 = time.perf_counter()
+        libs.append(clone_library(targets, key=0, ga_params=kw, batch_size=pool, workers=w))
+        walls.append(time.perf_counter() - t0)
+        lib = libs[-1]
+        print(f"   workers {w}: wall {walls[-1]:.1f} s = {walls[-1] / len(targets):.2f} s per clone, "
+              f"{3600 * len(targets) / walls[-1]:.0f} clones/h; {int(lib.success.sum())}/{len(lib)} "
+              f"succeeded; 3,240 clones at this rate ~{3240 * walls[-1] / len(targets) / 3600:.2f} h")
+    same = all(np.array_equal(libs[0].control_points, lb.control_points) for lb in libs[1:])
+    print(f"   speed-up with {workers} workers: {walls[0] / walls[1]:.2f}x; libraries equal: {same}")
 
 
 if __name__ == "__main__":

@@ -55,7 +55,9 @@ class RCASweepConfig:
     A: tuple[float, float, float] = param((0.2, 1.0, 0.1), help="aspect-ratio grid (first, last, step)")
     realisations: int = param(10, ge=1, help="clones per grid point")
     seed: int = param(0, ge=0, help="seed of clone 0; clone k uses seed + k")
-    batch_size: int = param(64, ge=1, help="GAs advanced in lockstep (one cost call per generation)")
+    batch_size: int = param(64, ge=1, help="GAs advanced in lockstep per process (one cost call per generation)")
+    workers: int = param(1, ge=1, help="cloning processes (one JAX cost call uses ~one CPU core; "
+                                       "set to the number of cores)")
     max_generations: int = param(500, ge=1, help="GA generation limit (§5.1: 500)")
     population: int = param(50, ge=2, help="GA population (§5.1: 50)")
     tolerance: float = param(0.0005, gt=0, help="GA cost tolerance (§5.1: 0.0005)")
@@ -207,7 +209,8 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
         progress(done, total, f"{state['ok']}/{state['n']} succeeded (this session)")
 
     lib = clone_library([tuple(t) for t in targets], key=cfg.seed, path=path, ga_params=_ga_params(cfg),
-                        batch_size=cfg.batch_size, progress=report, time_budget_s=cfg.time_budget_s)
+                        batch_size=cfg.batch_size, progress=report, time_budget_s=cfg.time_budget_s,
+                        workers=cfg.workers)
     run.add_timing("clone_s", time.perf_counter() - t0)
     shape = tuple(len(a) for a in axes)
     tried = np.zeros(shape)

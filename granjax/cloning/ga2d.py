@@ -386,6 +386,17 @@ def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
     return [out[k] for k in range(len(targets))]
 
 
+def _check_targets(targets, seeds):
+    targets = [tuple(float(t) for t in tgt) for tgt in targets]
+    seeds = [int(s) for s in seeds]
+    if len(seeds) != len(targets):
+        raise ValueError(f"clone_batch: {len(targets)} targets but {len(seeds)} seeds")
+    for tgt in targets:
+        if len(tgt) != 3 or not all(0 < t <= 1 for t in tgt):
+            raise ValueError(f"target (R, C, A) = {tgt}: expected three values in (0, 1]")
+    return targets, seeds
+
+
 def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, **ga_params) -> None:
     """Clone one grain per target with at most ``pool`` GAs in lockstep at a time.
 
@@ -397,13 +408,17 @@ def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, *
     finished are not reported.
     """
     params = GAParams(**ga_params)
-    targets = [tuple(float(t) for t in tgt) for tgt in targets]
-    seeds = [int(s) for s in seeds]
-    if len(seeds) != len(targets):
-        raise ValueError(f"clone_batch: {len(targets)} targets but {len(seeds)} seeds")
-    for tgt in targets:
-        if len(tgt) != 3 or not all(0 < t <= 1 for t in tgt):
-            raise ValueError(f"target (R, C, A) = {tgt}: expected three values in (0, 1]")
+    targets, seeds = _check_targets(targets, seeds)
+    _clone_items(zip(range(len(targets)), targets, seeds), params, pool, on_result, stop)
+
+
+def _clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
+    """`clone_stream` over an iterator of (k, target, seed), read lazily.
+
+    The iterator is advanced only when the pool has room, so a worker
+    process can draw its targets from a shared queue (`clone_library`'s
+    ``workers``).
+    """
     if pool < 1:
         raise ValueError(f"clone_stream: pool = {pool}, expected >= 1")
     _ensure_creator()
@@ -416,9 +431,11 @@ def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, *
         return cost_mod.population_cost_fn(p)
 
     def starts():
-        for k, (tgt, seed) in enumerate(zip(targets, seeds)):
-            yield _Run(k, tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
-                       random.Random(seed), [])
+        for k, tgt, seed in items:
+            r = _Run(k, tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
+                     random.Random(seed), [])
+            r.key = (tuple(tgt), int(seed))
+            yield r
 
     def done(r: _Run):
         if fine is not None and r.params is params and r.converged:
@@ -430,9 +447,10 @@ def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, *
             r2 = _Run(r.index, r.target, polar, fine, r.rng, r.history,
                       generations_before=r.generations, wall=r.wall)
             r2.evaluations = r.evaluations
+            r2.key = r.key
             return r2
         if on_result is not None:
-            on_result(r.index, _result(r, targets[r.index], seeds[r.index], params))
+            on_result(r.index, _result(r, r.key[0], r.key[1], params))
         return None
 
     _run_stream(starts(), fn_of, pool, done, stop)

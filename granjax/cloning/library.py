@@ -118,7 +118,8 @@ class ShapeLibrary:
 def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None = None,
                   batch_size: int = 32,
                   progress: Callable[[int, int, CloneResult], None] | None = None,
-                  save_every_s: float = 60.0, time_budget_s: float = 0.0) -> ShapeLibrary:
+                  save_every_s: float = 60.0, time_budget_s: float = 0.0,
+                  workers: int = 1) -> ShapeLibrary:
     """Clone one grain per target (R, C, A); resumable when ``path`` is given.
 
     At most ``batch_size`` GAs run in lockstep (one vectorised cost call per
@@ -131,12 +132,23 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     target order. ``time_budget_s`` > 0 stops cloning after that much wall
     time: the library then holds the clones finished so far (check
     ``len(lib)``), and a rerun with ``path`` continues.
+
+    ``workers`` > 1 runs that many worker processes (``spawn`` context),
+    each with its own pool of ``batch_size`` lockstep GAs, drawing targets
+    from one shared queue: one JAX cost call uses about one core of a CPU,
+    so on a multi-core machine the library is built ~``workers`` times
+    faster. Clone k is the same whichever process makes it (its own seed;
+    the cost of an individual does not depend on its batch beyond ~1e-16),
+    and saving, resuming and the time budget work as with one process.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    from granjax.cloning.ga2d import _seed_of, clone_stream
+    if not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    from granjax.cloning.ga2d import _check_targets, _seed_of, clone_stream
 
     targets = [tuple(float(v) for v in t) for t in targets]
+    _check_targets(targets, range(len(targets)))
     base_seed = _seed_of(key)
     ga_params = dict(ga_params or {})
     provenance = {
@@ -183,7 +195,17 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
         raise ValueError(f"time_budget_s must be >= 0 (0 = no limit), got {time_budget_s}")
     t_end = time.perf_counter() + time_budget_s
     stop = (lambda: time.perf_counter() > t_end) if time_budget_s else None
-    if todo:
+    if todo and workers > 1:
+        try:
+            _clone_in_workers([(k, targets[k], base_seed + k) for k in todo], ga_params, batch_size,
+                              int(workers), finished,
+                              time.time() + time_budget_s if time_budget_s else None)
+        except BaseException:
+            # Keep what the workers finished (a crash or Ctrl-C loses no clone).
+            if path is not None and new:
+                current().save(path)
+            raise
+    elif todo:
         clone_stream([targets[k] for k in todo], seeds=[base_seed + k for k in todo], pool=batch_size,
                      on_result=finished, stop=stop, **ga_params)
     if lib is None and not new:
@@ -195,6 +217,83 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     if path is not None and new:
         out.save(path)
     return out
+
+
+def _worker(tasks, results, ga_params: dict, pool: int, deadline, x64: bool):
+    """Body of a `clone_library` worker process: clone targets drawn from ``tasks``.
+
+    Sends ("result", k, CloneResult) per clone, then ("done", None, None);
+    an exception is sent as ("error", None, traceback text).
+    """
+    import traceback
+
+    try:
+        import jax
+
+        jax.config.update("jax_enable_x64", x64)  # the parent's precision
+        from granjax.cloning.ga2d import GAParams, _clone_items
+
+        params = GAParams(**ga_params)
+
+        def items():
+            # Blocking reads up to this worker's sentinel (None): a non-blocking
+            # read can see an empty queue before the parent's puts arrive.
+            while (item := tasks.get()) is not None:
+                yield item
+
+        stop = (lambda: time.time() > deadline) if deadline is not None else None
+        _clone_items(items(), params, pool, lambda k, res: results.put(("result", k, res)), stop)
+        results.put(("done", None, None))
+    except BaseException:
+        results.put(("error", None, traceback.format_exc()))
+
+
+def _clone_in_workers(items, ga_params: dict, pool: int, workers: int, on_result, deadline):
+    """Clone ``items`` [(k, target, seed)] in ``workers`` spawned processes.
+
+    Calls ``on_result(k, CloneResult)`` in this process as clones arrive.
+    Workers draw from one queue, so a worker stuck with slow (failing) GAs
+    does not hold back the others.
+    """
+    import multiprocessing as mp
+    import queue
+
+    import jax
+
+    ctx = mp.get_context("spawn")  # fork is unsafe with JAX's threads
+    tasks, results = ctx.Queue(), ctx.Queue()
+    n_workers = min(workers, len(items))
+    for item in items:
+        tasks.put(item)
+    for _ in range(n_workers):
+        tasks.put(None)
+    procs = [ctx.Process(target=_worker, args=(tasks, results, ga_params, pool, deadline,
+                                                    bool(jax.config.jax_enable_x64)),
+                         daemon=True, name=f"granjax-clone-{w}") for w in range(n_workers)]
+    for p in procs:
+        p.start()
+    running = len(procs)
+    try:
+        while running:
+            try:
+                kind, k, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise RuntimeError(f"clone_library: worker {dead[0].name} died with exit code "
+                                       f"{dead[0].exitcode} (out of memory?)") from None
+                continue
+            if kind == "result":
+                on_result(k, payload)
+            elif kind == "done":
+                running -= 1
+            else:
+                raise RuntimeError(f"clone_library: a worker failed:\n{payload}")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join(timeout=10)
 
 
 def _concat(a: ShapeLibrary, b: ShapeLibrary) -> ShapeLibrary:

@@ -217,6 +217,19 @@ def _pseudo_angle(x, y):
     return jnp.where(a < 0, a + 4.0, a)
 
 
+def _first_argmin(a):
+    """``jnp.argmin(a, axis=-1)`` (first index of the minimum) as two plain reductions.
+
+    XLA's CPU argmin is a variadic (value, index) reduction that does not
+    vectorise; a min followed by a min over the matching indices gives the
+    same index ~8x faster. Rows holding NaN give index 0.
+    """
+    m = jnp.min(a, axis=-1, keepdims=True)
+    idx = jnp.arange(a.shape[-1], dtype=jnp.int32)
+    first = jnp.min(jnp.where(a == m, idx, a.shape[-1]), axis=-1)
+    return jnp.where(first < a.shape[-1], first, 0)
+
+
 def _hull_area_kernel(p):
     """Exact convex-hull area of a point set [n, 2], loop-free, O(n²).
 
@@ -243,7 +256,7 @@ def _hull_area_kernel(p):
     ox, oy = q[:, 0:1], q[:, 1:2]  # outward direction at point i
     far = jnp.abs(vx) + jnp.abs(vy) > 4 * eps * scale  # j is not (a duplicate of) i
     ang = jnp.where(far, _pseudo_angle(ox * vx + oy * vy, ox * vy - oy * vx), jnp.inf)
-    j = jnp.argmin(ang, axis=1)
+    j = _first_argmin(ang)
     ux, uy = jnp.take_along_axis(vx, j[:, None], 1), jnp.take_along_axis(vy, j[:, None], 1)
     side = ux * vy - uy * vx  # cross(u_i, v_ik) ≥ 0: k on or left of i's line
     tol = 64 * eps * scale * (jnp.abs(ux) + jnp.abs(uy))
@@ -417,7 +430,10 @@ def _shrinking_ball(x, normal, stride: int, n_near: int = 64):
     k = jnp.argmax(radii)
     centre = xs[k] - radii[k] * ns[k]
     dist2 = (centre[0] - x[:, 0]) ** 2 + (centre[1] - x[:, 1]) ** 2
-    _, near = jax.lax.top_k(-dist2, min(n_near, x.shape[0]))
+    # Ranked in float32: XLA's CPU top_k is ~6x slower in float64, and only
+    # the membership of the near set depends on it (ties within float32
+    # rounding are samples equally near, either of which serves).
+    _, near = jax.lax.top_k(-dist2.astype(jnp.float32), min(n_near, x.shape[0]))
     # The strided samples keep the search from escaping through gaps between
     # the near samples; the near ones set the contacts to full resolution.
     obstacles = jnp.concatenate([x[near], xs], axis=0)

@@ -291,3 +291,40 @@ def test_stream_stops_when_asked_and_a_rerun_repeats_the_rest():
                  on_result=lambda k, r: again.__setitem__(rest[k], r), **kw)
     for k in rest:
         np.testing.assert_array_equal(again[k].control_points, full[k].control_points)
+
+
+def test_library_in_worker_processes_equals_one_process(tmp_path):
+    # workers=2 spawns two processes drawing targets from one queue; clone k
+    # has its own seed, so the library must equal the single-process one
+    # exactly (the GA's decisions do not depend on the batch; see
+    # test_lockstep_batch_equals_separate_runs), be in target order, and
+    # resume from a file like the single-process path.
+    targets = [(0.6, 0.95, 0.6), (0.5, 0.9, 0.5), (0.7, 0.97, 0.8), (1.0, 0.7, 1.0)]
+    kw = dict(max_generations=12)
+    one = clone_library(targets, key=21, ga_params=kw, batch_size=2)
+    path = tmp_path / "lib.npz"
+    one.select(np.array([False, True, False, False])).save(path)
+    seen = []
+    two = clone_library(targets, key=21, path=path, ga_params=kw, batch_size=2, workers=2,
+                        progress=lambda done, total, res: seen.append(res.seed))
+    assert sorted(seen) == [21, 23, 24]  # only the clones the file lacked
+    np.testing.assert_array_equal(two.seed, [21, 22, 23, 24])
+    for key in ("control_points", "outlines", "achieved", "cost", "generations", "success"):
+        np.testing.assert_array_equal(getattr(two, key), getattr(one, key), err_msg=key)
+    np.testing.assert_array_equal(ShapeLibrary.load(path).control_points, one.control_points)
+
+
+def test_library_workers_argument_and_worker_errors():
+    from granjax.cloning.library import _clone_in_workers
+
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        clone_library([(0.6, 0.95, 0.6)], key=0, workers=0)
+    with pytest.raises(ValueError, match=r"target \(R, C, A\) = \(0.5, 0.9, 1.5\)"):
+        clone_library([(0.6, 0.95, 0.6), (0.5, 0.9, 1.5)], key=0, workers=2)
+    # An exception inside a worker process reaches the caller with the
+    # worker's traceback (here an aspect ratio of 0 that skipped validation).
+    got = []
+    with pytest.raises(RuntimeError, match=r"a worker failed(.|\n)*target aspect ratio A = 0.0"):
+        _clone_in_workers([(0, (0.5, 0.9, 0.0), 0)], {"max_generations": 2}, 2, 2,
+                          lambda k, r: got.append(k), None)
+    assert got == []
