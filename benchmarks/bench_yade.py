@@ -122,6 +122,8 @@ def _gj_case(case: dict) -> dict:
     from granjax import dem
 
     sc = ys.load(case["file"])
+    if case.get("seed") is not None:  # the lattice of settle_box.py's SEED (README §3.5)
+        sc.params["SEED"] = int(case["seed"])
     n = sc.n_grains
     law = case["law"]
     tm = ys.template(sc)
@@ -129,7 +131,7 @@ def _gj_case(case: dict) -> dict:
     m_nodes = int(tm.max_nodes)
     cf_jit = jax.jit(dem.contact_forces)
     out = dict(code="granjax", law=law, dtype=case["dtype"], shape=sc.shape["kind"], N=n,
-               mode=case["mode"], nodes_per_grain=m_nodes, file=os.path.basename(case["file"]),
+               mode=case["mode"], seed=case.get("seed"), nodes_per_grain=m_nodes, file=os.path.basename(case["file"]),
                k_n=float(pr.k_n), node_weight_sum=float(np.asarray(tm.node_weight).sum()),
                analytic_area=ys.analytic_area(sc))
     run_kw = dict(until_rest=False, chunk=CHUNK, check_dt=False, verbose=True)
@@ -260,9 +262,10 @@ def run_granjax(dtype: str, cases: list, timeout: float) -> list:
     err = f"granjax worker ({dtype}) killed after {timeout:.0f} s" if killed else text[-2000:]
     res = [json.loads(line.split(" ", 1)[1]) for line in text.splitlines()
            if line.startswith("GJ_JSON ")]
-    done = {(os.path.basename(r.get("file", "")), r.get("law"), r.get("mode")) for r in res}
+    done = {(os.path.basename(r.get("file", "")), r.get("law"), r.get("mode"), r.get("seed"))
+            for r in res}
     for case in cases:
-        key = (os.path.basename(case["file"]), case["law"], case["mode"])
+        key = (os.path.basename(case["file"]), case["law"], case["mode"], case.get("seed"))
         if key not in done:
             res.append(dict(code="granjax", dtype=dtype, error="not run: " + err[-800:], **case))
     return res
@@ -310,26 +313,63 @@ def print_tables(dense: list, settle: list) -> None:
     if not settle:
         return
     print("\n### Settling from the lattice (KE ratio < 1e-4 at 3 checks, every 250 steps)\n")
-    print("| shape | N | code | law | dtype | reached rest | steps | wall s | ms/step | "
+    print("| shape | N | seed | code | law | dtype | reached rest | steps | wall s | ms/step | "
           "φ (sub-box) | Z_gg | Z_all | KE ratio end |")
-    print("|" + "---|" * 13)
+    print("|" + "---|" * 14)
     for r in settle:
         if "error" in r:
-            print(f"| {r.get('shape', '?')} | {r.get('N', '?')} | {r['code']} | {r.get('law', '')} | "
+            print(f"| {r.get('shape', '?')} | {r.get('N', '?')} | {r.get('seed', '')} | {r['code']} | "
+                  f"{r.get('law', '')} | "
                   f"{r.get('dtype', '')} | error: {r['error'][:120]} |")
             continue
         if r["code"] == "yade":
-            print(f"| {r['shape']} | {r['N']} | YADE -j{r['omp_threads']} | master–slave point | "
+            print(f"| {r['shape']} | {r['N']} | {r.get('seed', '')} | YADE -j{r['omp_threads']} | "
+                  f"master–slave point | "
                   f"float64 | {r['rest_reached']} | {r['rest_steps']} | {_fmt(r['rest_wall_s'], '.1f')} | "
                   f"{_fmt(1e3 * r['rest_time_per_step_s'])} | {_fmt(r['rest_packing_fraction'])} | "
                   f"{_fmt(r['rest_coordination_gg'])} | {_fmt(r['rest_coordination_all'])} | "
                   f"{_fmt(r['rest_ke_ratio'], '.2g')} |")
         else:
             f = r["final"]
-            print(f"| {r['shape']} | {r['N']} | granjax | {r['law']} | {r['dtype']} | "
-                  f"{r['rest_reached']} | {r['rest_steps']} | {_fmt(r['wall_s'], '.1f')} | "
+            print(f"| {r['shape']} | {r['N']} | {r.get('seed', '')} | granjax | {r['law']} | "
+                  f"{r['dtype']} | {r['rest_reached']} | {r['rest_steps']} | {_fmt(r['wall_s'], '.1f')} | "
                   f"{_fmt(1e3 * r['time_per_step_s'])} | {_fmt(f['phi'])} | {_fmt(f['Z_gg'])} | "
                   f"{_fmt(f['Z_all'])} | {_fmt(f['ke_ratio'], '.2g')} |")
+    _settle_summary(settle)
+
+
+def _settle_values(r):
+    """(reached rest, φ, Z_gg, Z_all, steps) of one settling result, either code."""
+    if r["code"] == "yade":
+        return (r["rest_reached"], r["rest_packing_fraction"], r["rest_coordination_gg"],
+                r["rest_coordination_all"], r["rest_steps"])
+    f = r["final"]
+    return r["rest_reached"], f["phi"], f["Z_gg"], f["Z_all"], r["rest_steps"]
+
+
+def _settle_summary(settle: list) -> None:
+    """Mean ± sample std over seeds of φ, Z and steps to rest, per (shape, code)."""
+    import numpy as np
+
+    groups = {}
+    for r in settle:
+        if "error" not in r:
+            groups.setdefault((r["shape"], r["N"], r["code"]), []).append(_settle_values(r))
+    if not groups:
+        return
+    print("\nOver seeds (runs that reached rest only; mean ± sample std):\n")
+    print("| shape | N | code | runs at rest | φ | Z_gg | Z_all | steps to rest |")
+    print("|" + "---|" * 8)
+    for (shape, n, code), vals in sorted(groups.items()):
+        ok = np.asarray([v[1:] for v in vals if v[0]], dtype=float)
+        cells = []
+        for k in range(4):
+            if len(ok) == 0:
+                cells.append("–")
+            else:
+                sd = f" ± {ok[:, k].std(ddof=1):.3g}" if len(ok) > 1 else ""
+                cells.append(f"{ok[:, k].mean():.4g}{sd}")
+        print(f"| {shape} | {n} | {code} | {len(ok)} of {len(vals)} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -347,10 +387,13 @@ def main() -> None:
     ap.add_argument("--settle", nargs="*", default=["sphere"],
                     help="shapes of the N = 100 settling run from the lattice (none: skip)")
     ap.add_argument("--settle-n", type=int, default=100)
+    ap.add_argument("--settle-seeds", type=int, nargs="+", default=[1],
+                    help="lattice seeds (settle_box.py SEED) of the settling runs, same in both codes")
     ap.add_argument("--settle-law", default="point")
     ap.add_argument("--settle-dtype", default="float32")
     ap.add_argument("--settle-max-wall", type=float, default=240.0,
                     help="wall-clock cap of each settling run, s (YADE: MAX_WALL)")
+    ap.add_argument("--no-dense", action="store_true", help="settling runs only")
     ap.add_argument("--skip-yade", action="store_true")
     ap.add_argument("--skip-granjax", action="store_true")
     ap.add_argument("--out", default=os.path.join(RUNS, "results.jsonl"))
@@ -383,7 +426,7 @@ def main() -> None:
     dense, settle = [], []
     cases = {dt: [] for dt in ("float32", "float64")}
     all_n = sorted(set(args.n) | {n for _, _, ns in variants for n in ns})
-    for shape in args.shapes:
+    for shape in ([] if args.no_dense else args.shapes):
         for n in all_n:
             f = state_file(shape, n)
             if not args.skip_yade:
@@ -402,18 +445,23 @@ def main() -> None:
     if args.settle and args.settle != ["none"]:
         for shape in args.settle:
             f = state_file(shape, args.settle_n)
-            if not args.skip_yade:
-                r = run_yade(shape, args.settle_n, mode="rest", steps=0, threads=args.yade_threads,
-                             init=None, timeout=args.settle_max_wall + 120,
-                             extra_env=dict(MAX_WALL=str(args.settle_max_wall),
-                                            MAX_TOTAL=str(args.settle_max_wall + 60)))
-                r.setdefault("shape", shape)
-                r.setdefault("N", args.settle_n)
-                r["code"] = "yade"
-                settle.append(r)
-                print(f"# YADE settle {shape}: {r.get('rest_steps', r.get('error'))} steps", flush=True)
-            cases[args.settle_dtype].append(dict(file=f, law=args.settle_law, mode="settle",
-                                                 max_steps=400000, max_wall=args.settle_max_wall))
+            for seed in args.settle_seeds:
+                if not args.skip_yade:
+                    r = run_yade(shape, args.settle_n, mode="rest", steps=0,
+                                 threads=args.yade_threads, init=None,
+                                 timeout=args.settle_max_wall + 120,
+                                 extra_env=dict(MAX_WALL=str(args.settle_max_wall),
+                                                MAX_TOTAL=str(args.settle_max_wall + 60),
+                                                SEED=str(seed)))
+                    r.setdefault("shape", shape)
+                    r.setdefault("N", args.settle_n)
+                    r["code"], r["seed"] = "yade", seed
+                    settle.append(r)
+                    print(f"# YADE settle {shape} seed {seed}: "
+                          f"{r.get('rest_steps', r.get('error'))} steps", flush=True)
+                cases[args.settle_dtype].append(dict(file=f, law=args.settle_law, mode="settle",
+                                                     seed=seed, max_steps=400000,
+                                                     max_wall=args.settle_max_wall))
     if not args.skip_granjax:
         for dt, cs in cases.items():
             if not cs:

@@ -320,6 +320,7 @@ def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
                      rve=(center, cfg.measure.rve_diameter), title=f"seed {seed}")
         plot_force_chains(run.plots_dir / f"force_chains_seed{seed}.png", x, pairs[touching],
                           np.asarray(f.normal)[touching], outlines=nodes, mask=mask, box=view,
+                          shift=None if f.shift is None else np.asarray(f.shift)[touching],
                           title=f"force chains, seed {seed}")
     if cfg.vtk:
         from granjax.io.vtk import write_contacts, write_grains

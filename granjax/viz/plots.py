@@ -120,7 +120,7 @@ def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, 
 
 def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None, max_width: float = 3.0,
                       min_fraction: float = 0.0, color="k", outlines=None, mask=None, box=None,
-                      title: str | None = None, figsize=(6.0, 6.0)):
+                      shift=None, title: str | None = None, figsize=(6.0, 6.0)):
     """Force chains: a line between the centroids of each contacting pair, width ∝ |F_n|.
 
     Args:
@@ -129,6 +129,9 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
       pair_mask: [K] valid rows. max_width: line width (points) of the largest force.
       min_fraction: hide contacts below this fraction of the largest force.
       outlines, mask: optional [N, M, 2] grain outlines drawn light grey underneath.
+      shift: [K, 2] periodic image shift of each pair (`ContactForces.shift`: j acts from
+        x_j + shift). A pair across a periodic boundary is drawn as its branch vector at both
+        ends, x_i → x_j + s and x_i − s → x_j, instead of a line across the cell.
 
     Figs 2.1 and 4.3 of the thesis show chains this way.
     """
@@ -142,17 +145,24 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
         raise ValueError(f"normal_force must be [K={len(p)}], got {np.shape(normal_force)}")
     if not 0 <= min_fraction < 1:
         raise ValueError(f"min_fraction must be in [0, 1), got {min_fraction}")
+    s = np.zeros((len(p), c.shape[1])) if shift is None else np.asarray(shift, np.float64)
+    if s.shape != (len(p), c.shape[1]):
+        raise ValueError(f"shift must be [K={len(p)}, {c.shape[1]}], got {np.shape(shift)}")
     keep = (p >= 0).all(1)
     if pair_mask is not None:
         keep &= np.asarray(pair_mask, bool)
-    p, f = p[keep], f[keep]
+    p, f, s = p[keep], f[keep], s[keep]
     if outlines is not None:
         ax.add_collection(PolyCollection(_polygons(outlines, mask), facecolors="0.88", edgecolors="0.6",
                                          linewidths=0.2))
     fmax = f.max() if len(f) else 0.0
     show = f > min_fraction * fmax if fmax > 0 else np.zeros(len(f), bool)
-    segs = np.stack([c[p[show, 0]], c[p[show, 1]]], 1) if show.any() else np.zeros((0, 2, 2))
     widths = max_width * f[show] / fmax if fmax > 0 else np.zeros(0)
+    ci, cj, sv = c[p[show, 0]], c[p[show, 1]], s[show]
+    segs = np.stack([ci, cj + sv], 1) if show.any() else np.zeros((0, 2, 2))
+    across = np.any(sv != 0, axis=1)  # the other end of a pair across a periodic boundary
+    segs = np.concatenate([segs, np.stack([ci[across] - sv[across], cj[across]], 1)])
+    widths = np.concatenate([widths, widths[across]])
     ax.add_collection(LineCollection(segs, linewidths=widths, colors=color, capstyle="round"))
     if box is not None:
         _draw_box(ax, box)

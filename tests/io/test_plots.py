@@ -59,6 +59,24 @@ def test_force_chain_widths_proportional_to_force():
         plot_force_chains(None, c, pairs, f[:2])
 
 
+def test_force_chains_across_a_periodic_boundary_are_drawn_as_branch_vectors():
+    # Cell of period 10 in x: grain 1 at x = 9.5 touches grain 0 at x = 0.5 through the
+    # boundary (its image nearest 0 is at 9.5 − 10 = −0.5, so shift = (−10, 0)). The
+    # chain must be the 1 m branch vector at both ends of the cell, never the 9 m line.
+    c = np.array([[0.5, 1.0], [9.5, 1.0], [5.0, 1.0], [6.0, 1.0]])
+    pairs = np.array([[0, 1], [2, 3]])
+    shift = np.array([[-10.0, 0.0], [0.0, 0.0]])
+    ax = plot_force_chains(None, c, pairs, np.array([1.0, 2.0]), shift=shift)
+    segs = [np.asarray(s) for s in ax.collections[-1].get_segments()]
+    np.testing.assert_allclose(segs[0], [[0.5, 1.0], [-0.5, 1.0]])  # 0 → image of 1
+    np.testing.assert_allclose(segs[1], [[5.0, 1.0], [6.0, 1.0]])  # inside the cell: as before
+    np.testing.assert_allclose(segs[2], [[10.5, 1.0], [9.5, 1.0]])  # image of 0 → 1
+    assert all(np.linalg.norm(sg[1] - sg[0]) == pytest.approx(1.0) for sg in segs)
+    np.testing.assert_allclose(ax.collections[-1].get_linewidths(), [1.5, 3.0, 1.5])
+    with pytest.raises(ValueError, match="shift"):
+        plot_force_chains(None, c, pairs, np.array([1.0, 2.0]), shift=shift[:1])
+
+
 def test_map_shows_values_and_blanks_nan(tmp_path):
     v = np.array([[0.8, 0.85, np.nan], [0.82, 0.9, 0.87]])
     ax = plot_map(tmp_path / "map.png", v, x=[0.2, 0.3, 0.4], y=[0.7, 0.8], label="φ", annotate=True)
