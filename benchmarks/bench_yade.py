@@ -464,9 +464,13 @@ def main() -> None:
                                                      max_wall=args.settle_max_wall))
     if not args.skip_granjax:
         for dt, cs in cases.items():
-            if not cs:
-                continue
-            for r in run_granjax(dt, cs, timeout=3600):
+            # Dense cases share one worker; each settling run gets its own: a long run
+            # recompiles its chunk as buffers grow, and after ~30 compiles one process
+            # hit "LLVM compilation error: Cannot allocate memory" (the process's
+            # memory-map limit, vm.max_map_count = 65530 here).
+            groups = [[c for c in cs if c["mode"] != "settle"]] + [
+                [c] for c in cs if c["mode"] == "settle"]
+            for r in (r for g in groups if g for r in run_granjax(dt, g, timeout=3600)):
                 (settle if r.get("mode") == "settle" else dense).append(r)
                 if "error" in r:
                     print(f"# granjax {dt} {os.path.basename(r.get('file', '?'))} {r.get('law')}: "

@@ -118,6 +118,25 @@ def _evaluate(state: State, contacts: Contacts, templates, params: Params):
 
 _evaluate_jit = jax.jit(_evaluate)
 
+#: Compiled chunk / evaluation programs kept per process. Each compiled program holds ~1,000
+#: memory mappings on the CPU backend (measured: a 3D settling run's process grew ~1k maps
+#: per chunk compile); a long run whose buffers grow many times, or many runs of different
+#: sizes in one process, would otherwise reach the kernel's limit (vm.max_map_count, 65,530
+#: by default) and die with "LLVM compilation error: Cannot allocate memory". Past this
+#: many entries the caches are cleared (the current shapes recompile once).
+MAX_CACHED_PROGRAMS = 8
+
+
+def _bound_compile_cache() -> bool:
+    """Clear the chunk / evaluation compile caches if they hold more than MAX_CACHED_PROGRAMS."""
+    cleared = False
+    for fn in (_chunk_jit, _evaluate_jit):
+        size = getattr(fn, "_cache_size", None)  # jax.jit's cache size (JAX >= 0.4.26)
+        if size is not None and size() > MAX_CACHED_PROGRAMS:
+            fn.clear_cache()
+            cleared = True
+    return cleared
+
 
 def _first_bad_grain(state: State):
     bad = ~np.isfinite(np.asarray(state.x)).all(1) | ~np.isfinite(np.asarray(state.v)).all(1)
@@ -151,6 +170,7 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
 
 def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls) -> bool:
     """Grow the narrow-phase node / wall-pair buffers that ``n_nodes`` / ``n_walls`` overflow."""
+    _bound_compile_cache()  # a growth means new shapes: old programs pile up
     grown = False
     if int(n_nodes) > contacts.node_capacity:
         broad_phase.grow_nodes(int(n_nodes))
@@ -205,6 +225,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
       wall_capacity: initial buffer sizes (default: sized from the first build).
     """
     t0 = time.perf_counter()
+    _bound_compile_cache()
     check_inputs(state, templates, params, check_dt=check_dt, allow_unstable_dt=allow_unstable_dt)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")

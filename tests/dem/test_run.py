@@ -58,7 +58,7 @@ def test_pile_reaches_rest(settled):
 
 
 @pytest.mark.slow
-def test_overflow_recovers_and_compiles_once_per_capacity(settled):
+def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     s0, tmpl, p, (s_ref, _, info_ref) = settled
     before = run_mod.TRACE_COUNT["chunk"]
     s1, c1, info = dem.run(s0, tmpl, p, chunk=1000, max_steps=40000, capacity=1,
@@ -81,6 +81,18 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled):
     dem.run(s0, tmpl, p, chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
             node_capacity=info.node_capacity, verbose=False)
     assert run_mod.TRACE_COUNT["chunk"] == mid
+    # Every growth compiles new shapes, and on the CPU each program holds ~1,000 memory
+    # maps: a long run that grows many times must not keep them all (a 3D settling
+    # benchmark died at the kernel's map limit). With the bound at 1 the same overflowing
+    # run keeps at most 2 programs (1 + the one compiled after the last check) and
+    # computes exactly the same thing.
+    monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 1)
+    s2, _, info2 = dem.run(s0, tmpl, p, chunk=1000, max_steps=40000, capacity=1,
+                           node_capacity=4, verbose=False)
+    assert run_mod._chunk_jit._cache_size() <= 2 and run_mod._evaluate_jit._cache_size() <= 2
+    assert run_mod.TRACE_COUNT["chunk"] > mid  # programs were dropped and compiled again
+    assert info2.reallocations == info.reallocations and info2.steps == info.steps
+    np.testing.assert_array_equal(np.asarray(s2.x), np.asarray(s1.x))
 
 
 def test_removal_without_recompiling(settled):
