@@ -22,3 +22,19 @@ def key():
 def rng():
     """A reproducible numpy generator for host-side random test data."""
     return np.random.default_rng(20261214)
+
+
+@pytest.fixture(autouse=True)
+def _keep_compiled_programs(monkeypatch):
+    """No eviction of compiled engine programs inside tests.
+
+    `granjax.dem.run` clears its compile caches past MAX_CACHED_PROGRAMS entries (a guard
+    against the kernel's memory-map limit in long runs). A test worker process compiles many
+    shapes across tests, so an eviction could hit any test that counts traces ("same shapes:
+    nothing recompiled"). The guard itself is tested with an explicit bound in
+    tests/dem/test_run.py.
+    """
+    import importlib
+
+    run_mod = importlib.import_module("granjax.dem.run")  # granjax.dem.run is also a function
+    monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 10**9)

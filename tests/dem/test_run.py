@@ -78,27 +78,30 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     assert info.reached_rest
     # Same capacities again: no new compilation.
     mid = run_mod.TRACE_COUNT["chunk"]
-    dem.run(s0, tmpl, p, chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
-            node_capacity=info.node_capacity, verbose=False)
+    again = dict(chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
+                 node_capacity=info.node_capacity, verbose=False)
+    s_again = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # Every growth compiles new shapes, and on the CPU each program holds ~1,000 memory
-    # maps: a long run that grows many times must not keep them all (a 3D settling
-    # benchmark died at the kernel's map limit). With the bound at 1 the same overflowing
-    # run keeps at most 2 programs (1 + the one compiled after the last check) and
-    # computes exactly the same thing.
+    # maps: a long run must not keep them all (a 3D settling benchmark that regrew its
+    # buffers ~40 times died at the kernel's map limit). With the bound at 1 the cached
+    # programs (one per capacity above) are dropped: the same run compiles once more,
+    # keeps at most 2 programs and computes exactly the same thing.
+    assert run_mod._chunk_jit._cache_size() > 1
     monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 1)
-    s2, _, info2 = dem.run(s0, tmpl, p, chunk=1000, max_steps=40000, capacity=1,
-                           node_capacity=4, verbose=False)
+    s_bounded = dem.run(s0, tmpl, p, **again)[0]
+    assert run_mod.TRACE_COUNT["chunk"] > mid  # dropped, so compiled again
     assert run_mod._chunk_jit._cache_size() <= 2 and run_mod._evaluate_jit._cache_size() <= 2
-    assert run_mod.TRACE_COUNT["chunk"] > mid  # programs were dropped and compiled again
-    assert info2.reallocations == info.reallocations and info2.steps == info.steps
-    np.testing.assert_array_equal(np.asarray(s2.x), np.asarray(s1.x))
+    np.testing.assert_array_equal(np.asarray(s_bounded.x), np.asarray(s_again.x))
 
 
 def test_removal_without_recompiling(settled):
     _, tmpl, p, (s, c, info) = settled
     top = int(np.argmax(np.asarray(s.x)[:, 1]))
     s2 = dem.remove(s, [top])
+    # Warm-up with the settled pile's shapes (an earlier test may have evicted them).
+    dem.run(s, tmpl, p, contacts=c, broad_phase=info.broad_phase, chunk=1000, n_steps=1000,
+            until_rest=False, verbose=False)
     before = run_mod.TRACE_COUNT["chunk"]
     s3, c3, info3 = dem.run(s2, tmpl, p, contacts=c, broad_phase=info.broad_phase, chunk=1000,
                             max_steps=20000, verbose=False)
