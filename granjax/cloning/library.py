@@ -136,8 +136,9 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     ``workers`` > 1 runs that many worker processes (``spawn`` context),
     each with its own pool of ``batch_size`` lockstep GAs, drawing targets
     from one shared queue: one JAX cost call uses about one core of a CPU,
-    so on a multi-core machine the library is built ~``workers`` times
-    faster. Clone k is the same whichever process makes it (its own seed;
+    so on a machine with spare physical cores the library is built up to
+    ``workers`` times faster (on this project's 2-vCPU VM: 1.06×,
+    docs/benchmarks.md). Clone k is the same whichever process makes it (its own seed;
     the cost of an individual does not depend on its batch beyond ~1e-16),
     and saving, resuming and the time budget work as with one process.
     """

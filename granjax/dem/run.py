@@ -170,7 +170,7 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
 
 def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls) -> bool:
     """Grow the narrow-phase node / wall-pair buffers that ``n_nodes`` / ``n_walls`` overflow."""
-    _bound_compile_cache()  # a growth means new shapes: old programs pile up
+    _bound_compile_cache()  # checked every chunk: growths add programs for new shapes
     grown = False
     if int(n_nodes) > contacts.node_capacity:
         broad_phase.grow_nodes(int(n_nodes))

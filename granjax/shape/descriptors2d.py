@@ -220,9 +220,10 @@ def _pseudo_angle(x, y):
 def _first_argmin(a):
     """``jnp.argmin(a, axis=-1)`` (first index of the minimum) as two plain reductions.
 
-    XLA's CPU argmin is a variadic (value, index) reduction that does not
-    vectorise; a min followed by a min over the matching indices gives the
-    same index ~8x faster. Rows holding NaN give index 0.
+    XLA's CPU argmin is a variadic (value, index) reduction; in float64 it
+    does not vectorise, and a min followed by a min over the matching indices
+    gives the same index ~8x faster (float32: no measurable difference).
+    Rows holding NaN give index 0.
     """
     m = jnp.min(a, axis=-1, keepdims=True)
     idx = jnp.arange(a.shape[-1], dtype=jnp.int32)
