@@ -53,6 +53,7 @@ from granjax.dem import laws
 from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import cross, rotation_matrix
+from granjax.shape.templates import NODE_BLOCK
 
 SOFT_MARGIN = 40.0  # softplus(−40) ≈ 4e-18: culling beyond Φ > 40 ε drops nothing that matters
 
@@ -78,14 +79,19 @@ class Contacts:
     stale: jnp.ndarray
     """[] bool: a grain moved more than skin/2 since the build."""
     n_walls_needed: jnp.ndarray
-    """[] int32 largest number of grain–wall pairs within reach seen since the build
-    (> wall_capacity: overflow)."""
+    """[] int32 largest number of (grain, wall, node block) triples within reach seen since
+    the build (> wall_capacity: overflow)."""
     bond: Any = None
     """extension slot for per-pair bond state (D9); None: no bonds."""
+    n_blocks_needed: Any = None
+    """[] int32 largest number of culled-in node blocks seen since the build (>
+    block_capacity: overflow); None counts as 0."""
     node_capacity: int = struct.field(pytree_node=False, default=1024)
     """size of the compacted node buffer of the narrow phase."""
+    block_capacity: int = struct.field(pytree_node=False, default=256)
+    """size of the compacted node-block buffer of the narrow phase (its first culling stage)."""
     wall_capacity: int = struct.field(pytree_node=False, default=64)
-    """size of the compacted grain–wall pair buffer of the wall phase."""
+    """size of the compacted (grain, wall, node block) buffer of the wall phase."""
 
     @property
     def capacity(self) -> int:
@@ -93,8 +99,11 @@ class Contacts:
 
     @property
     def overflow(self):
-        return ((self.n_pairs_needed > self.capacity) | (self.n_nodes_needed > self.node_capacity)
+        over = ((self.n_pairs_needed > self.capacity) | (self.n_nodes_needed > self.node_capacity)
                 | (self.n_walls_needed > self.wall_capacity))
+        if self.n_blocks_needed is not None:
+            over = over | (self.n_blocks_needed > self.block_capacity)
+        return over
 
 
 @struct.dataclass
@@ -110,6 +119,7 @@ class PairGeometry:
     energy: jnp.ndarray    # [...] elastic energy, J
     n_nodes: jnp.ndarray   # [] culled-in nodes (grain–grain only)
     shift: Any = None      # [P, d] image shift s: j acts from x_j + s (grain–grain; None: walls)
+    n_blocks: Any = None   # [] culled-in node blocks (grain–grain only)
 
 
 # ------------------------------------------------------------------------------ lookup
@@ -272,13 +282,14 @@ class BroadPhase:
 
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
                  node_capacity: int | None = None, wall_capacity: int | None = None,
-                 domain=None, verbose: bool = True):
+                 block_capacity: int | None = None, domain=None, verbose: bool = True):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
         self.templates = templates
         self.skin = float(skin)
         self.capacity = capacity
         self.node_capacity = node_capacity
+        self.block_capacity = block_capacity
         self.wall_capacity = wall_capacity
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.radius)))
@@ -294,7 +305,7 @@ class BroadPhase:
         self.origin = None
         self._periodic_set = False
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity", "period"))
-        self._count_nodes = jax.jit(count_culled_nodes, static_argnames=("smooth_margin", "period"))
+        self._count_nodes = jax.jit(count_culled, static_argnames=("smooth_margin", "period"))
         self._count_walls = jax.jit(count_wall_candidates)
 
     def _set_period(self, params, dim: int):
@@ -427,22 +438,29 @@ class BroadPhase:
             ft = jnp.zeros((cap, d), state.x.dtype)
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
-        if self.node_capacity is None:
-            cnt = int(self._count_nodes(state, pairs, self.templates, smooth_margin=margin,
-                                        period=period))
-            self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
+        if self.node_capacity is None or self.block_capacity is None:
+            n_blk, cnt = (int(v) for v in self._count_nodes(state, pairs, self.templates,
+                                                            smooth_margin=margin, period=period))
+            if self.node_capacity is None:
+                self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
+            if self.block_capacity is None:
+                self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32)
+        n_wall_slots = n * w * -(-self.templates.max_nodes // NODE_BLOCK[state.dim])
         if self.wall_capacity is None:
-            # grain–wall pairs within reach now or after a skin's motion, with room to grow
+            # (grain, wall, node block) triples within reach now or after a skin's motion,
+            # with room to grow
             cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
-            self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n * w, 64))
+            self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),
                         n_nodes_needed=jnp.zeros((), jnp.int32), stale=jnp.zeros((), bool),
                         n_walls_needed=jnp.zeros((), jnp.int32),
                         bond=None if old is None else old.bond,
+                        n_blocks_needed=jnp.zeros((), jnp.int32),
                         node_capacity=int(self.node_capacity),
-                        wall_capacity=int(min(self.wall_capacity, max(n * w, 1))))
+                        block_capacity=int(self.block_capacity),
+                        wall_capacity=int(min(self.wall_capacity, max(n_wall_slots, 1))))
 
     def device_carry(self):
         """(jax-md neighbour list, cell-box lower corner, upper corner): the chunk's rebuild state."""
@@ -459,9 +477,17 @@ class BroadPhase:
         self.reallocations.append(("nodes", self.node_capacity, new))
         self.node_capacity = new
 
+    def grow_blocks(self, needed: int):
+        new = int(math.ceil(1.5 * needed)) + 16
+        print(f"[granjax.dem] narrow-phase block buffer overflow: {needed} node blocks needed, "
+              f"capacity {self.block_capacity}; reallocating with capacity {new}")
+        self.reallocations.append(("blocks", self.block_capacity, new))
+        self.block_capacity = new
+
     def grow_walls(self, needed: int):
         new = int(math.ceil(1.5 * needed)) + 16
-        print(f"[granjax.dem] wall-phase buffer overflow: {needed} grain–wall pairs within reach, "
+        print(f"[granjax.dem] wall-phase buffer overflow: {needed} (grain, wall, node block) "
+              f"triples within reach, "
               f"capacity {self.wall_capacity}; reallocating with capacity {new}")
         self.reallocations.append(("walls", self.wall_capacity, new))
         self.wall_capacity = new
@@ -528,17 +554,32 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius, period=None)
 
 
 # ------------------------------------------------------------------------------ narrow phase
-def _query_nodes(state, pairs, templates, frames, margin, shift=None):
-    """Culling mask [P, 2, M] of the nodes of both directions (cheap, in the query's body frame).
+def _node_blocks(templates):
+    """Nodes in blocks of B = NODE_BLOCK[d] consecutive nodes: ([T, K, B, d], mask [T, K, B],
+    block centre [T, K, d], block radius [T, K]) with the bounding sphere of each block's real
+    nodes (centre of their box, farthest node; a block without real nodes gets radius −1).
+    Geometry for the culling only (no gradient flows through it)."""
+    nodes = jax.lax.stop_gradient(templates.nodes)
+    t, m, d = nodes.shape
+    b = NODE_BLOCK[d]
+    k = -(-m // b)
+    nb = jnp.pad(nodes, ((0, 0), (0, k * b - m), (0, 0))).reshape(t, k, b, d)
+    mb = jnp.pad(templates.node_mask, ((0, 0), (0, k * b - m))).reshape(t, k, b)
+    big = jnp.asarray(jnp.finfo(nodes.dtype).max, nodes.dtype)
+    lo = jnp.min(jnp.where(mb[..., None], nb, big), 2)
+    hi = jnp.max(jnp.where(mb[..., None], nb, -big), 2)
+    has = jnp.any(mb, 2)
+    centre = jnp.where(has[..., None], 0.5 * (lo + hi), 0.0)
+    r2 = jnp.max(jnp.where(mb, jnp.sum((nb - centre[:, :, None]) ** 2, -1), 0.0), 2)
+    rho = jnp.where(has, jnp.sqrt(r2) * (1 + 1e-6), -1.0)  # (1e-6: round-off of the square root)
+    return nb, mb, centre, rho
 
-    A node p of the query grain q can only be inside the host h if it lies within the
-    host's bounding radius of h's centroid: |p − d|² < (r_h + margin)² with
-    d = R_qᵀ (x_h − x_q), one dot product per node (periodic: j at its image x_j + s,
-    so x_h − x_q gains +s for (q, h) = (i, j) and −s for (j, i)); the full transforms are done for
-    the survivors only (after compaction). (A second test against the host's body-frame
-    box, d² products per node, was tried and removed: with the node buffer's size fixed
-    it made the step 1.6× slower in 2D and 2.4× in 3D; docs/benchmarks.md.)
-    """
+
+def _pair_frames(state, pairs, templates, frames, margin, shift=None):
+    """Per pair and direction (query q, host h; [P, 2] each) what the culling needs, in the
+    query's body frame: the host centroid d = R_qᵀ(x_h − x_q) (periodic: j at x_j + s), the
+    host's reach r_h + margin, and (if the templates carry a `solid_cover`) the host's cover
+    sphere centres R_qᵀ(x_h + R_h c − x_q) [P, 2, S, d] and radii + margin [P, 2, S]."""
     n = state.n_grains
     i, j = pairs[:, 0], pairs[:, 1]
     valid = i < n
@@ -547,24 +588,66 @@ def _query_nodes(state, pairs, templates, frames, margin, shift=None):
     q = jnp.stack([ic, jc], 1)  # [P, 2] query grain
     hgr = jnp.stack([jc, ic], 1)  # host grain
     tq, th = state.template[q], state.template[hgr]
-    nodes, weight, nmask = _template_nodes(templates, tq)
     rel = state.x[hgr] - state.x[q]  # [P, 2, d]
     if shift is not None:  # periodic: the image of j nearest i
         rel = rel + jnp.stack([shift, -shift], 1)
-    dvec = jnp.einsum("pkba,pkb->pka", frames[q], rel)  # [P, 2, d]
-    reach = templates.radius[th] + margin
-    lim = reach * reach - jnp.sum(dvec * dvec, -1)  # [P, 2]
-    node_sq = jnp.sum(nodes * nodes, -1)
-    mask = (node_sq - 2.0 * jnp.einsum("pkmd,pkd->pkm", nodes, dvec) < lim[..., None])
-    mask = mask & nmask & valid[:, None, None]
-    return q, hgr, th, tq, weight, mask
+    rel = jax.lax.stop_gradient(rel)
+    fq = jax.lax.stop_gradient(frames[q])
+    dvec = jnp.einsum("pkba,pkb->pka", fq, rel)  # [P, 2, d]
+    reach = jax.lax.stop_gradient(templates.radius[th]) + margin
+    cover = None
+    if templates.cover_center is not None:
+        fh = jax.lax.stop_gradient(frames[hgr])
+        cc = templates.cover_center[th]  # [P, 2, S, d] host body frame
+        a = jnp.einsum("pkba,pkbc->pkac", fq, fh)  # R_qᵀ R_h
+        cq = dvec[:, :, None, :] + jnp.einsum("pkac,pksc->pksa", a, cc)
+        cover = (cq, templates.cover_radius[th] + margin)
+    return q, hgr, th, tq, valid, dvec, reach, cover
 
 
-def count_culled_nodes(state, pairs, templates, smooth_margin: float = 0.0, period=None):
-    """Number of nodes that survive the narrow phase's culling (sizes the node buffer)."""
+def _cull_blocks(state, pairs, templates, frames, margin, shift=None):
+    """Block mask [P, 2, K]: the bounding sphere of a block of the query's nodes reaches the
+    host (its bounding sphere and its cover), and the per-pair data for the node test."""
+    q, hgr, th, tq, valid, dvec, reach, cover = _pair_frames(state, pairs, templates, frames,
+                                                            margin, shift)
+    _, _, centre, rho = _node_blocks(templates)
+    cen, r = centre[tq], rho[tq]  # [P, 2, K, d], [P, 2, K]
+    lim = reach[..., None] + r  # [P, 2, K]
+    mask = jnp.sum((cen - dvec[:, :, None, :]) ** 2, -1) < lim * lim
+    if cover is not None:
+        cq, cr = cover
+        rr = cr[:, :, None, :] + r[..., None]  # [P, 2, K, S]
+        d2 = jnp.sum((cen[:, :, :, None, :] - cq[:, :, None, :, :]) ** 2, -1)
+        mask = mask & jnp.any((d2 < rr * rr) & (rr > 0), -1)
+    mask = mask & (r >= 0) & valid[:, None, None]
+    return mask, (q, hgr, th, tq, dvec, reach, cover)
+
+
+def _node_test(p, nmask, dvec, reach, cover):
+    """Node mask for query-frame nodes p [R, B, d] of rows with dvec [R, d], reach [R] and
+    cover ([R, S, d], [R, S]) (or None): inside the host's bounding sphere and its cover."""
+    ok = jnp.sum((p - dvec[:, None, :]) ** 2, -1) < (reach * reach)[:, None]
+    if cover is not None:
+        cq, cr = cover
+        d2 = jnp.sum((p[:, :, None, :] - cq[:, None, :, :]) ** 2, -1)  # [R, B, S]
+        ok = ok & jnp.any(d2 < (cr * cr)[:, None, :], -1)
+    return ok & nmask
+
+
+def count_culled(state, pairs, templates, smooth_margin: float = 0.0, period=None):
+    """(blocks, nodes) that survive the narrow phase's culling (sizes its two buffers)."""
     shift = None if period is None else pair_shift(state.x, pairs, period)
-    *_, mask = _query_nodes(state, pairs, templates, _frames(state), smooth_margin, shift)
-    return jnp.sum(mask)
+    bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(
+        state, pairs, templates, _frames(state), smooth_margin, shift)
+    nb, mb, _, _ = _node_blocks(templates)
+    p, _, k = bmask.shape
+    b = nb.shape[2]
+    rows = lambda a: jnp.repeat(a.reshape((p * 2,) + a.shape[2:]), k, axis=0)
+    cov = None if cover is None else (rows(cover[0]), rows(cover[1]))
+    pts = nb[tq].reshape(p * 2 * k, b, -1)
+    nm = _node_test(pts, mb[tq].reshape(p * 2 * k, b), rows(dvec), rows(reach), cov)
+    nm = nm & bmask.reshape(-1)[:, None]
+    return jnp.sum(bmask).astype(jnp.int32), jnp.sum(nm).astype(jnp.int32)
 
 
 def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
@@ -573,33 +656,63 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     Periodic axes: j is taken at its image nearest i, x_j + s (s = `pair_shift`, returned
     in ``shift``): both directions' transforms, the contact points (near x_i) and the
     torque arms of j use it.
+
+    Culling in two stages (cheap arithmetic in the query's body frame, before any lookup):
+    blocks of B consecutive nodes (`_node_blocks`) whose bounding sphere cannot reach the
+    host are dropped and the rest compacted into ``block_capacity`` slots; their nodes are
+    tested one by one (inside the host's bounding sphere and, with a `solid_cover`, one of
+    its cover spheres) and compacted into ``node_capacity`` slots. A node that passes the
+    node test is in a block that passes the block test (triangle inequality), so the
+    survivors — and their order — are exactly those of a node-by-node test.
     """
     frames = _frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
     periodic = params.period is not None
     shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
-    q, hgr, th, tq, weight, mask = _query_nodes(state, contacts.pairs, templates, frames, margin,
-                                                shift if periodic else None)
-    p, _, m = mask.shape
+    bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(
+        state, contacts.pairs, templates, frames, margin, shift if periodic else None)
+    nb, mb, _, _ = _node_blocks(templates)
+    p, _, kb = bmask.shape
+    bsz = nb.shape[2]
+    m = templates.max_nodes
     d = state.dim
-    total = p * 2 * m
-    cap = contacts.node_capacity
-    mflat = mask.reshape(-1)
+    # stage 1: compact the blocks that can reach their host
+    bflat = bmask.reshape(-1)
+    n_blocks = jnp.sum(bflat).astype(jnp.int32)
+    bcap = contacts.block_capacity
+    bsel = jnp.nonzero(bflat, size=bcap, fill_value=bflat.shape[0])[0]
+    bgood = bsel < bflat.shape[0]
+    bselc = jnp.minimum(bsel, bflat.shape[0] - 1)
+    brow = bselc // kb  # pair-direction index in [P * 2]
+    bk = bselc % kb
+    tq_b = tq.reshape(-1)[brow]
+    cov_b = None if cover is None else (cover[0].reshape((p * 2,) + cover[0].shape[2:])[brow],
+                                        cover[1].reshape(p * 2, -1)[brow])
+    nmask = _node_test(nb[tq_b, bk], mb[tq_b, bk] & bgood[:, None], dvec.reshape(-1, d)[brow],
+                       reach.reshape(-1)[brow], cov_b)  # [bcap, B]
+    # stage 2: compact the nodes that can touch
+    mflat = nmask.reshape(-1)
     count = jnp.sum(mflat).astype(jnp.int32)
+    cap = contacts.node_capacity
+    total = bcap * bsz
     sel = jnp.nonzero(mflat, size=cap, fill_value=total)[0]
     good = sel < total
     selc = jnp.minimum(sel, total - 1)
-    slot = selc // m  # index into [P * 2]
+    bslot = selc // bsz
+    slot = brow[bslot]  # index into [P * 2]
     pair = slot // 2
     direction = slot % 2
-    w_s = weight.reshape(total)[selc]
-    host = hgr.reshape(-1)[slot]
-    query = q.reshape(-1)[slot]
-    node = selc % m
+    node = jnp.minimum(bk[bslot] * bsz + selc % bsz, m - 1)
+    weight = templates.node_weight
     if templates.n_templates == 1:
         p_s = templates.nodes[0][node]
+        w_s = weight[0][node]
     else:
-        p_s = templates.nodes[tq.reshape(-1)[slot], node]
+        tq_s = tq.reshape(-1)[slot]
+        p_s = templates.nodes[tq_s, node]
+        w_s = weight[tq_s, node]
+    host = hgr.reshape(-1)[slot]
+    query = q.reshape(-1)[slot]
     x_q, x_h = state.x[query], state.x[host]
     if periodic:  # grain j sits at x_j + s: it is the query of direction 1, the host of 0
         s_p = shift[pair]
@@ -663,23 +776,32 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         k_eff = jnp.where(has, params.k_n, 0.0)
         energy = 0.5 * params.k_n * delta * delta
     return PairGeometry(f_el=f_el, k_eff=k_eff, delta=delta, point=point, torque_i=ti,
-                        torque_j=tj, energy=energy, n_nodes=count, shift=shift)
+                        torque_j=tj, energy=energy, n_nodes=count, shift=shift,
+                        n_blocks=n_blocks)
 
 
 def _wall_reach(state, templates, walls, margin):
-    """[N, W] bool: grain i's bounding sphere reaches wall w (centroid distance < r_i + margin).
+    """[N, W, K] bool: block k of grain i can reach wall w (its bounding sphere's centre is
+    closer than its radius + margin to the wall surface, or behind it).
 
-    Every wall's signed distance is 1-Lipschitz, so a node (within r_i of the
-    centroid) can only penetrate a wall whose centroid distance is below r_i.
+    Every wall's signed distance is 1-Lipschitz (planes, cylinders, and frustums, whose
+    distance is measured along the generator's normal), so a node within ρ_k of the block
+    centre c_k has s ≥ s(c_k) − ρ_k: blocks that fail the test hold no node within the
+    margin of the wall.
     """
-    s, _ = jax.vmap(lambda wall: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(state.x)
-                    )(walls)  # [W, N]
-    r = templates.radius[state.template]
-    return (s.T < (r + margin)[:, None]) & state.active[:, None]
+    _, _, centre, rho = _node_blocks(templates)
+    frames = jax.lax.stop_gradient(_frames(state))
+    x = jax.lax.stop_gradient(state.x)
+    cen = x[:, None, :] + jnp.einsum("nab,nkb->nka", frames, centre[state.template])  # [N, K, d]
+    s, _ = jax.vmap(lambda wall: jax.vmap(jax.vmap(lambda p: walls_mod.signed_distance(wall, p)))(
+        cen))(walls)  # [W, N, K]
+    r = rho[state.template]  # [N, K]
+    ok = (s < (r + margin)[None]) & (r >= 0)[None] & state.active[None, :, None]
+    return jnp.transpose(ok, (1, 0, 2))
 
 
 def count_wall_candidates(state, templates, walls, margin):
-    """Number of grain–wall pairs within reach (sizes the wall-phase buffer)."""
+    """Number of (grain, wall, node block) triples within reach (sizes the wall-phase buffer)."""
     if walls.n_walls == 0:
         return jnp.zeros((), jnp.int32)
     return jnp.sum(_wall_reach(state, templates, walls, margin)).astype(jnp.int32)
@@ -688,32 +810,50 @@ def count_wall_candidates(state, templates, walls, margin):
 def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
     """Elastic normal contact of every grain with every wall, [N, W] (same traction law).
 
-    Only grain–wall pairs within reach (`_wall_reach`) are evaluated: they are
-    compacted into a buffer of ``capacity`` pairs (order preserved), their
-    nodes tested against their wall, and the results scattered back to [N, W]
-    (zeros elsewhere). ``n_nodes`` holds the number of pairs within reach (>
+    Only the node blocks that can reach a wall (`_wall_reach`: [N, W, K] triples of grain,
+    wall and block of B consecutive nodes) are evaluated: they are compacted into a buffer of
+    ``capacity`` triples (order preserved: grain, wall, block), their nodes tested against
+    their wall, and the per-(grain, wall) results reduced by sorted segment sums (zeros for
+    pairs out of reach). ``n_nodes`` holds the number of triples within reach (>
     ``capacity``: overflow, handled by the driver like the node buffer).
     """
     wl = params.walls
     n, d = state.x.shape
     nw = wl.n_walls
     margin = SOFT_MARGIN * params.smooth_eps
-    within = _wall_reach(state, templates, wl, margin)
+    within = _wall_reach(state, templates, wl, margin)  # [N, W, K]
+    kb = within.shape[2]
+    total = n * nw * kb
     needed = jnp.sum(within).astype(jnp.int32)
-    cap = max(min(int(capacity), n * nw), 1)
-    sel = jnp.nonzero(within.reshape(-1), size=cap, fill_value=n * nw)[0]
-    good = sel < n * nw
-    gi = jnp.where(good, sel // nw, 0)
-    wi = jnp.where(good, sel % nw, 0)
+    cap = max(min(int(capacity), total), 1)
+    sel = jnp.nonzero(within.reshape(-1), size=cap, fill_value=total)[0]
+    good = sel < total
+    selc = jnp.minimum(sel, total - 1)
+    pair = selc // kb  # (grain, wall) index g·W + w, sorted
+    gi = pair // nw
+    wi = pair % nw
+    bk = selc % kb
+    nb, mb, _, _ = _node_blocks(templates)
+    bsz = nb.shape[2]
+    m = templates.max_nodes
+    node = jnp.minimum(bk[:, None] * bsz + jnp.arange(bsz)[None, :], m - 1)  # [K', B]
+    tg = state.template[gi]
+    nodes = templates.nodes[tg[:, None], node]  # [K', B, d] (gradients flow to the nodes)
+    weight = templates.node_weight[tg[:, None], node]
+    nmask = mb[tg, bk] & good[:, None]
     frames = _frames(state)
-    nodes, weight, nmask = _template_nodes(templates, state.template[gi])  # [K, M, d]
-    xw = state.x[gi][:, None, :] + jnp.einsum("kab,kmb->kma", frames[gi], nodes)  # [K, M, d]
+    xg = state.x[gi]
+    xw = xg[:, None, :] + jnp.einsum("kab,kmb->kma", frames[gi], nodes)  # [K', B, d]
     wall_k = jax.tree_util.tree_map(lambda a: a[wi], wl)
     s, nrm = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
-                      )(wall_k, xw)  # [K, M], [K, M, d]
-    ok = nmask & good[:, None]
+                      )(wall_k, xw)  # [K', B], [K', B, d]
+    ok = nmask
     pen = jnp.where(ok, laws.penetration(s, params.smooth_eps), 0.0)
-    xc = state.x[gi][:, None, :]
+    xc = xg[:, None, :]
+    npair = n * nw
+    row = jnp.where(good, pair, npair)  # padding → an extra segment that is dropped
+    seg = lambda v: jax.ops.segment_sum(v, row, num_segments=npair + 1,
+                                        indices_are_sorted=True)[:npair]
     if params.law == "node":
         t, dtdp, e_dens = laws.traction(pen, params.k_n, params.hertz_exponent)
         wgt = jnp.where(ok, weight, 0.0)
@@ -721,31 +861,35 @@ def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
               else (pen > 0).astype(pen.dtype))
         f = (t * wgt)[..., None] * nrm
         c = xw + 0.5 * pen[..., None] * nrm
-        f_el = f.sum(1)
+        f_el = seg(f.sum(1))
         fabs = laws.safe_sqrt(jnp.sum(f * f, -1))
-        fsum = fabs.sum(1)
-        point = (fabs[..., None] * c).sum(1) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
-        ti = cross(c - xc, f).sum(1)
-        k_eff = (dtdp * on * wgt).sum(1)
-        energy = (e_dens * wgt).sum(1)
-        delta = pen.max(1)
-    else:
-        k = jnp.argmax(pen, axis=1)  # [K]
-        delta = jnp.take_along_axis(pen, k[:, None], 1)[:, 0]
-        nk = jnp.take_along_axis(nrm, k[:, None, None], 1)[:, 0, :]
-        xk = jnp.take_along_axis(xw, k[:, None, None], 1)[:, 0, :]
-        f_el = params.k_n * delta[:, None] * nk
-        point = xk + 0.5 * delta[:, None] * nk
-        ti = cross(point - state.x[gi], f_el)
+        fsum = seg(fabs.sum(1))
+        point = seg((fabs[..., None] * c).sum(1)) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
+        ti = seg(cross(c - xc, f).sum(1))
+        k_eff = seg((dtdp * on * wgt).sum(1))
+        energy = seg((e_dens * wgt).sum(1))
+        delta = jax.ops.segment_max(pen.max(1), row, num_segments=npair + 1,
+                                    indices_are_sorted=True)[:npair]
+        delta = jnp.maximum(delta, 0.0)
+    else:  # point law: the deepest node over all the pair's blocks (the first one on ties)
+        kk = jnp.argmax(pen, axis=1)  # [K']
+        dblk = jnp.take_along_axis(pen, kk[:, None], 1)[:, 0]
+        nk = jnp.take_along_axis(nrm, kk[:, None, None], 1)[:, 0, :]
+        xk = jnp.take_along_axis(xw, kk[:, None, None], 1)[:, 0, :]
+        dmax = jax.ops.segment_max(dblk, row, num_segments=npair + 1, indices_are_sorted=True)
+        idx = jnp.arange(cap)
+        first = jax.ops.segment_min(jnp.where(good & (dblk >= dmax[row]), idx, cap), row,
+                                    num_segments=npair + 1, indices_are_sorted=True)[:npair]
+        has = first < cap
+        fc = jnp.minimum(first, cap - 1)
+        delta = jnp.where(has, jnp.maximum(dmax[:npair], 0.0), 0.0)
+        nk, xk = nk[fc], xk[fc]
+        f_el = jnp.where(has[:, None], params.k_n * delta[:, None] * nk, 0.0)
+        point = jnp.where(has[:, None], xk + 0.5 * delta[:, None] * nk, 0.0)
+        ti = cross(point - jnp.repeat(state.x, nw, axis=0), f_el)
         k_eff = jnp.where(delta > 0, params.k_n, 0.0)
         energy = 0.5 * params.k_n * delta * delta
-    # scatter back to [N, W]; padding rows go to an extra row that is dropped
-    row = jnp.where(good, gi, n)
-
-    def back(v):
-        out = jnp.zeros((n + 1, nw) + v.shape[1:], v.dtype)
-        return out.at[row, wi].set(v)[:n]  # pairs are distinct; padding → row n
-
+    back = lambda v: v.reshape((n, nw) + v.shape[1:])
     ti = back(ti)
     return PairGeometry(f_el=back(f_el), k_eff=back(k_eff), delta=back(delta), point=back(point),
                         torque_i=ti, torque_j=jnp.zeros_like(ti), energy=back(energy),

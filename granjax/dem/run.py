@@ -51,6 +51,7 @@ class RunInfo:
     redone_chunks: int = 0
     capacity: int = 0
     node_capacity: int = 0
+    block_capacity: int = 0
     wall_capacity: int = 0
     reallocations: list = field(default_factory=list)
     wall_time_s: float = 0.0
@@ -168,10 +169,15 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
             warnings.warn(msg, RuntimeWarning)
 
 
-def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls) -> bool:
-    """Grow the narrow-phase node / wall-pair buffers that ``n_nodes`` / ``n_walls`` overflow."""
+def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls,
+                  n_blocks=None) -> bool:
+    """Grow the narrow-phase node / block and wall-pair buffers that ``n_nodes`` / ``n_blocks``
+    / ``n_walls`` overflow."""
     _bound_compile_cache()  # checked every chunk: growths add programs for new shapes
     grown = False
+    if n_blocks is not None and int(n_blocks) > contacts.block_capacity:
+        broad_phase.grow_blocks(int(n_blocks))
+        grown = True
     if int(n_nodes) > contacts.node_capacity:
         broad_phase.grow_nodes(int(n_nodes))
         grown = True
@@ -210,7 +216,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         check_dt: bool = True, allow_unstable_dt: bool = False, overlap_tol: float = 0.05,
         check_overlap: bool = True, capacity: int | None = None,
         node_capacity: int | None = None, wall_capacity: int | None = None,
-        verbose: bool = True):
+        block_capacity: int | None = None, verbose: bool = True):
     """Run to rest and/or for ``n_steps`` steps; returns (state, contacts, RunInfo).
 
     Args:
@@ -222,7 +228,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
       progress: called after each chunk with a dict (steps, ke, unbalanced, rebuilds).
       check_dt / allow_unstable_dt: error (or warn) if dt exceeds `critical_dt`.
       overlap_tol: allowed initial overlap / radius. capacity, node_capacity,
-      wall_capacity: initial buffer sizes (default: sized from the first build).
+      block_capacity, wall_capacity: initial buffer sizes (default: sized from the first build).
     """
     t0 = time.perf_counter()
     _bound_compile_cache()
@@ -238,11 +244,11 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     if broad_phase is None:
         broad_phase = BroadPhase(templates, skin=skin, capacity=capacity,
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
-                                 verbose=verbose)
+                                 block_capacity=block_capacity, verbose=verbose)
     contacts = broad_phase.build(state, params, old=contacts)
     while True:  # the first evaluation must fit the buffers too (forces, overlap check)
-        s0, _, cf, (n_nodes, n_walls) = _evaluate_jit(state, contacts, templates, params)
-        if not _grow_buffers(broad_phase, contacts, n_nodes, n_walls):
+        s0, _, cf, (n_nodes, n_walls, n_blocks) = _evaluate_jit(state, contacts, templates, params)
+        if not _grow_buffers(broad_phase, contacts, n_nodes, n_walls, n_blocks):
             break
         contacts = broad_phase.build(state, params, old=contacts)
     state = s0
@@ -258,7 +264,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         n = min(chunk, limit - info.steps)
         s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
                                                     broad_phase.device_carry(), n=chunk)
-        if _grow_buffers(broad_phase, c1, c1.n_nodes_needed, c1.n_walls_needed):
+        if _grow_buffers(broad_phase, c1, c1.n_nodes_needed, c1.n_walls_needed,
+                         c1.n_blocks_needed):
             # redo the chunk from its start state with the larger buffers
             contacts = broad_phase.build(state, params, old=contacts)
             info.redone_chunks += 1
@@ -297,6 +304,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
             break
     info.capacity = contacts.capacity
     info.node_capacity = contacts.node_capacity
+    info.block_capacity = contacts.block_capacity
     info.wall_capacity = contacts.wall_capacity
     info.reallocations = list(broad_phase.reallocations)
     info.wall_time_s = time.perf_counter() - t0

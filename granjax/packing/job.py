@@ -139,6 +139,7 @@ def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
     flat["__capacity"] = np.asarray(ck.capacity)
     flat["__node_capacity"] = np.asarray(ck.node_capacity)
     flat["__wall_capacity"] = np.asarray(ck.wall_capacity)
+    flat["__block_capacity"] = np.asarray(ck.block_capacity)
     atomic_write(run.checkpoint_dir / f"seed{k}.npz", lambda f: np.savez(f, **flat))
 
 
@@ -154,11 +155,13 @@ def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheck
         flat = {key: z[key] for key in z.files}
     cap, ncap = int(flat.pop("__capacity")), int(flat.pop("__node_capacity"))
     wcap = int(flat.pop("__wall_capacity"))
+    bcap = int(flat.pop("__block_capacity", 0)) or like.contacts.block_capacity
     restored = serialization.from_state_dict(like, _unflatten(flat))
     restored = jax.tree_util.tree_map(jnp.asarray, restored)
-    contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap)
+    contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap,
+                                         block_capacity=bcap)
     return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
-                            wall_capacity=wcap,
+                            wall_capacity=wcap, block_capacity=bcap,
                             steps=jnp.asarray(restored.steps))
 
 

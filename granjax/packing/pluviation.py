@@ -132,6 +132,7 @@ class PluviationCheckpoint:
     capacity: int = struct.field(pytree_node=False, default=0)
     node_capacity: int = struct.field(pytree_node=False, default=0)
     wall_capacity: int = struct.field(pytree_node=False, default=0)
+    block_capacity: int = struct.field(pytree_node=False, default=0)
 
 
 @dataclasses.dataclass
@@ -286,16 +287,23 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         n = int(np.sum(counts))
         capacity = (3 if setup.dim == 2 else 8) * n + 16
         node_capacity = 24 * capacity
+        # node blocks within reach of a partner: ~3–4 per direction of a touching pair in 2D
+        # (8-node blocks), ~6 in 3D (16-node blocks), fewer for pairs in the skin only
+        block_capacity = (8 if setup.dim == 2 else 14) * capacity
         # Grains along the walls of the settled packing: the floor and the two (3D: four)
         # side walls up to the packing's height, ~one per grain diameter (×1.5 room).
         r_min = float(np.min(np.asarray(templates.radius)[np.asarray(counts) > 0]))
         per_wall = setup.box_width / (2 * r_min)
-        wall_capacity = int(1.5 * (per_wall ** (setup.dim - 1)) * (1 + 2 * (setup.dim - 1))) + 16
+        # The wall phase's buffer holds (grain, wall, node block) triples: ~3 blocks of a disk
+        # and ~9 of a sphere lie within their own radius of the wall they rest on.
+        wall_pairs = 1.5 * (per_wall ** (setup.dim - 1)) * (1 + 2 * (setup.dim - 1))
+        wall_capacity = int((3 if setup.dim == 2 else 9) * wall_pairs) + 16
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
         capacity, node_capacity = resume.capacity, resume.node_capacity
         wall_capacity = resume.wall_capacity or None
+        block_capacity = resume.block_capacity or None
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
     skin = 0.35 * r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
@@ -305,7 +313,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     # function of (state, previous list, capacities), as after a resume.
     broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
-                                 domain=(box[0], box[1]), verbose=verbose)
+                                 block_capacity=block_capacity, domain=(box[0], box[1]),
+                                 verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
     ke_hist: list[float] = []
@@ -330,11 +339,13 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         reached = info.reached_rest
         capacity, node_capacity = int(contacts.capacity), int(contacts.node_capacity)
         wall_capacity = int(contacts.wall_capacity)
+        block_capacity = int(contacts.block_capacity)
         if on_checkpoint is not None:
             on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
                                                steps=jnp.asarray(steps), capacity=capacity,
                                                node_capacity=node_capacity,
-                                               wall_capacity=wall_capacity))
+                                               wall_capacity=wall_capacity,
+                                               block_capacity=block_capacity))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).

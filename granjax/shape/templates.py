@@ -39,7 +39,8 @@ class GrainTemplates:
     grid_shape: jnp.ndarray
     """[T, d] int32 number of valid grid points per axis (rest is padding)."""
     nodes: jnp.ndarray
-    """[T, M, d] surface nodes in the body frame, length (ordered along the outline in 2D)."""
+    """[T, M, d] surface nodes in the body frame, length (ordered along the outline in 2D; in
+    3D `make_template` orders them in compact blocks of NODE_BLOCK[3], see `block_order`)."""
     node_weight: jnp.ndarray
     """[T, M] quadrature weight of each node: boundary length (2D) or area (3D); 0 on padding."""
     node_mask: jnp.ndarray
@@ -54,6 +55,12 @@ class GrainTemplates:
     """[T] bounding radius: max distance of the grain surface from the centroid, length."""
     density: jnp.ndarray
     """[T] density, mass / length^d."""
+    cover_center: jnp.ndarray | None = None
+    """[T, S, d] centres of S body-frame spheres whose union covers the solid (Φ < 0), or None.
+    Used by the narrow phase to cull nodes of a partner that cannot touch (`solid_cover`);
+    None: the bounding sphere alone."""
+    cover_radius: jnp.ndarray | None = None
+    """[T, S] radii of the cover spheres (padding repeats a template's first sphere)."""
 
     @property
     def dim(self) -> int:
@@ -75,13 +82,100 @@ class GrainTemplates:
         """Templates ``t`` (int, slice or index array) as a smaller batch."""
         if isinstance(t, (int, np.integer)):
             t = slice(int(t), int(t) + 1)
-        return GrainTemplates(**{f: getattr(self, f)[t] for f in _FIELDS})
+        return GrainTemplates(**{f: (None if getattr(self, f) is None else getattr(self, f)[t])
+                                 for f in _FIELDS + _COVER})
 
 
 _FIELDS = (
     "phi", "origin", "spacing", "grid_shape", "nodes", "node_weight", "node_mask",
     "volume", "mass", "inertia", "radius", "density",
 )
+_COVER = ("cover_center", "cover_radius")
+
+#: Nodes per block of the narrow phase's two-stage culling (`granjax.dem.contact`): consecutive
+#: runs of this many nodes are tested as one bounding sphere first. 2D nodes are ordered along
+#: the outline (consecutive nodes are neighbours); `make_template` orders 3D nodes by recursive
+#: bisection so that each block is a compact patch of the surface.
+NODE_BLOCK = {2: 8, 3: 16}
+MAX_COVER_SPHERES = 8
+
+
+def block_order(nodes, block: int) -> np.ndarray:
+    """Permutation of ``nodes`` [M, d] into spatially compact blocks of ``block`` nodes.
+
+    Recursive bisection: a set is sorted along its widest axis and split so that the first
+    part holds a multiple of ``block`` nodes (about half); sets of ≤ ``block`` nodes are
+    leaves. Every block but the last of each branch is full.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+
+    def split(idx):
+        if idx.size <= block:
+            return [idx]
+        p = nodes[idx]
+        axis = int(np.argmax(p.max(0) - p.min(0)))
+        idx = idx[np.argsort(p[:, axis], kind="stable")]
+        left = block * int(np.ceil(idx.size / block / 2))
+        return split(idx[:left]) + split(idx[left:])
+
+    return np.concatenate(split(np.arange(nodes.shape[0])))
+
+
+def solid_cover(phi, origin, spacing: float, radius: float,
+                max_spheres: int = MAX_COVER_SPHERES):
+    """(centres [S, d], radii [S]) of body-frame spheres whose union covers the solid Φ < 0.
+
+    Exact for the interpolated level set: a point with Φ < 0 lies in a grid cell with a
+    corner Φ < 0 (multilinear interpolation is a convex combination of the corners), and
+    every such cell lies inside the sphere its centre is assigned to (radius = farthest
+    assigned cell centre + half the cell diagonal). Centres by k-means on those cells
+    (farthest-point start, deterministic); the S kept (1 … ``max_spheres``) minimises the
+    covered volume inside the bounding sphere × (1 + 0.1 S) — a proxy for the narrow
+    phase's cost (nodes that survive the culling vs. tests per node). S = 1 returns the
+    bounding sphere itself (centroid, ``radius``): no gain over it for round grains.
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    d = phi.ndim
+    h = float(spacing)
+    corner = phi[(slice(0, -1),) * d]
+    for off in np.ndindex(*(2,) * d):
+        corner = np.minimum(corner, phi[tuple(slice(o, phi.shape[k] - 1 + o) for k, o in enumerate(off))])
+    grid = np.stack(np.meshgrid(*[np.asarray(origin)[k] + h * (np.arange(phi.shape[k] - 1) + 0.5)
+                                  for k in range(d)], indexing="ij"), -1).reshape(-1, d)
+    solid = grid[corner.reshape(-1) < 0]
+    best = (np.zeros((1, d)), np.array([float(radius)]))
+    if solid.shape[0] < 2 or max_spheres < 2:
+        return best
+    half_diag = 0.5 * h * np.sqrt(d)
+    # volume samples: a lattice of spacing h over the bounding sphere (which may leave the grid)
+    ax = h * (np.arange(-np.ceil(radius / h), np.ceil(radius / h) + 1))
+    sample = np.stack(np.meshgrid(*[ax] * d, indexing="ij"), -1).reshape(-1, d)
+    sample = sample[np.sum(sample * sample, -1) < radius * radius]
+    best_score = float(sample.shape[0])
+    for s in range(2, max_spheres + 1):
+        centres = [solid[np.argmax(np.sum(solid * solid, -1))]]
+        dist = np.sum((solid - centres[0]) ** 2, -1)
+        for _ in range(s - 1):
+            centres.append(solid[np.argmax(dist)])
+            dist = np.minimum(dist, np.sum((solid - centres[-1]) ** 2, -1))
+        c = np.array(centres)
+        for _ in range(20):
+            lab = np.argmin(np.sum((solid[:, None] - c[None]) ** 2, -1), 1)
+            c = np.array([solid[lab == j].mean(0) if np.any(lab == j) else c[j] for j in range(s)])
+        dist = np.sqrt(np.sum((solid[:, None] - c[None]) ** 2, -1))  # [cells, s]
+        lab = np.argmin(dist, 1)
+        for _ in range(10):  # shrink: each cell goes to the sphere it is deepest inside
+            r = np.array([dist[lab == j, j].max() if np.any(lab == j) else 0.0 for j in range(s)])
+            lab = np.argmin(dist - r[None], 1)
+        r = np.array([dist[lab == j, j].max() if np.any(lab == j) else 0.0
+                      for j in range(s)]) + half_diag
+        keep = np.array([np.any(lab == j) for j in range(s)])
+        c, r = c[keep], r[keep]
+        covered = np.any(np.sum((sample[:, None] - c[None]) ** 2, -1) < r[None] ** 2, 1)
+        score = float(covered.sum()) * (1 + 0.1 * c.shape[0])
+        if score < best_score:
+            best, best_score = (c, r), score
+    return best
 
 
 def grid_around(lo, hi, spacing: float, margin_cells: int = 3):
@@ -134,19 +228,26 @@ def make_template(
     inertia = np.asarray(inertia_per_density, dtype=np.float64) * density
     if d == 3 and inertia.shape != (3,):
         raise ValueError(f"3D inertia must be 3 principal moments, got shape {inertia.shape}")
+    node_weight = np.asarray(node_weight, dtype=np.float64)
+    if d == 3:  # compact blocks of nodes for the narrow phase's culling (order is free in 3D)
+        perm = block_order(nodes, NODE_BLOCK[3])
+        nodes, node_weight = nodes[perm], node_weight[perm]
+    cover_c, cover_r = solid_cover(phi, origin, spacing, radius)
     return GrainTemplates(
         phi=jnp.asarray(phi)[None],
         origin=jnp.asarray(np.asarray(origin, dtype=np.float64))[None],
         spacing=jnp.asarray([spacing]),
         grid_shape=jnp.asarray(np.asarray(phi.shape, dtype=np.int32))[None],
         nodes=jnp.asarray(nodes)[None],
-        node_weight=jnp.asarray(np.asarray(node_weight, dtype=np.float64))[None],
+        node_weight=jnp.asarray(node_weight)[None],
         node_mask=jnp.ones((1, nodes.shape[0]), dtype=bool),
         volume=jnp.asarray([volume]),
         mass=jnp.asarray([density * volume]),
         inertia=jnp.asarray(inertia)[None],
         radius=jnp.asarray([radius]),
         density=jnp.asarray([density]),
+        cover_center=jnp.asarray(cover_c)[None],
+        cover_radius=jnp.asarray(cover_r)[None],
     )
 
 
@@ -177,7 +278,20 @@ def stack(templates: Sequence[GrainTemplates]) -> GrainTemplates:
         out["node_mask"].append(np.pad(np.asarray(t.node_mask), [(0, 0), (0, dm)]))
         for f in ("origin", "spacing", "grid_shape", "volume", "mass", "inertia", "radius", "density"):
             out[f].append(np.asarray(getattr(t, f)))
-    return GrainTemplates(**{f: jnp.asarray(np.concatenate(v, axis=0)) for f, v in out.items()})
+    cover = {}
+    if any(t.cover_center is not None for t in templates):
+        # templates without a cover get their bounding sphere; pad S by repeating sphere 0
+        cc = [np.asarray(t.cover_center) if t.cover_center is not None
+              else np.zeros((1, 1, d)) for t in templates]
+        cr = [np.asarray(t.cover_radius) if t.cover_radius is not None
+              else np.asarray(t.radius)[:, None] for t in templates]
+        s_max = max(c.shape[1] for c in cc)
+        cover["cover_center"] = jnp.asarray(np.concatenate(
+            [np.concatenate([c] + [c[:, :1]] * (s_max - c.shape[1]), 1) for c in cc], 0))
+        cover["cover_radius"] = jnp.asarray(np.concatenate(
+            [np.concatenate([r] + [r[:, :1]] * (s_max - r.shape[1]), 1) for r in cr], 0))
+    return GrainTemplates(**{f: jnp.asarray(np.concatenate(v, axis=0)) for f, v in out.items()},
+                          **cover)
 
 
 def disk(radius: float, *, n_nodes: int = 100, spacing: float | None = None,

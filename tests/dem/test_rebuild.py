@@ -95,17 +95,33 @@ def test_in_chunk_rebuilds_reproduce_the_host_rebuild_path():
     np.testing.assert_allclose(np.asarray(s_dev.v), np.asarray(s2.v), rtol=0, atol=1e-9)
 
 
-def test_wall_phase_evaluates_only_pairs_within_reach_and_overflows_loudly():
+def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
+    from granjax.shape.templates import NODE_BLOCK
+
     tmpl = disk(R, n_nodes=64)
     # grain 0 presses the floor, grain 1 touches nothing, grain 2 is in a corner (2 walls)
     x = [[5 * R, 0.99 * R], [5 * R, 5 * R], [0.995 * R, 0.995 * R]]
     s = dem.init_state(x, tmpl)
     box = walls.box([0, 0], [10 * R, 10 * R])
     p = dem.make_params(2, dt=1e-6, k_n=1e8, gravity=[0, 0], walls=box)
-    assert int(contact.count_wall_candidates(s, tmpl, box, 0.0)) == 3
-    full = contact.wall_phase(s, tmpl, p, 3 * 4)  # room for every (grain, wall) pair
-    tight = contact.wall_phase(s, tmpl, p, 3)  # exactly the pairs within reach
-    assert int(tight.n_nodes) == 3
+    # Triples (grain, wall, block of 8 nodes) within reach: a block's bounding sphere (8
+    # of 64 nodes on the circle: chord half-length R sin(7π/64), centre at R cos(7π/64)
+    # from the grain's) reaches a wall it is closer to than its radius. By hand: counted
+    # from the block geometry in numpy.
+    k = 64 // NODE_BLOCK[2]
+    nodes = np.asarray(tmpl.nodes[0]).reshape(k, NODE_BLOCK[2], 2)
+    centre = 0.5 * (nodes.min(1) + nodes.max(1))
+    rho = np.linalg.norm(nodes - centre[:, None], axis=-1).max(1)
+    expect = 0
+    for xi in np.asarray(x):
+        c = xi + centre  # orientation 0
+        dist = np.stack([c[:, 0], c[:, 1], 10 * R - c[:, 0], 10 * R - c[:, 1]], 1)
+        expect += int(np.sum(dist < rho[:, None]))
+    needed = int(contact.count_wall_candidates(s, tmpl, box, 0.0))
+    assert needed == expect and 0 < needed < 3 * 4 * k
+    full = contact.wall_phase(s, tmpl, p, 3 * 4 * k)  # room for every triple
+    tight = contact.wall_phase(s, tmpl, p, needed)  # exactly the triples within reach
+    assert int(tight.n_nodes) == needed
     for a, b in ((full.f_el, tight.f_el), (full.torque_i, tight.torque_i),
                  (full.delta, tight.delta), (full.energy, tight.energy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -115,8 +131,9 @@ def test_wall_phase_evaluates_only_pairs_within_reach_and_overflows_loudly():
     # Too small a buffer: the run reports it, reallocates, and ends like a roomy run.
     out_small = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=1,
                         verbose=False)
-    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=12,
-                      verbose=False)
-    assert ("walls", 1, 21) in out_small[2].reallocations  # ceil(1.5 × 3) + 16 slots
+    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50,
+                      wall_capacity=3 * 4 * k, verbose=False)
+    grown = [r for r in out_small[2].reallocations if r[0] == "walls"]
+    assert grown and grown[0][1] == 1 and grown[0][2] >= int(np.ceil(1.5 * needed)) + 16
     np.testing.assert_allclose(np.asarray(out_small[0].x), np.asarray(out_big[0].x),
                                rtol=0, atol=1e-15)

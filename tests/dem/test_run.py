@@ -66,20 +66,22 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     kinds = [r[0] for r in info.reallocations]
     assert "pairs" in kinds and "nodes" in kinds  # both overflows happened, loudly recorded
     assert info.redone_chunks >= 1
-    # One trace per (pair capacity, node capacity, wall capacity, neighbour-list) combination:
+    # One trace per (pair, node, block and wall capacity, neighbour-list) combination:
     # the initial one plus one per recorded reallocation at most (static shapes and the
     # jax-md list's cell box; nothing else retraces).
     traces = run_mod.TRACE_COUNT["chunk"] - before
     assert 2 <= traces <= 1 + len(info.reallocations)
     # The recovered run is the same computation as one that never overflowed
     # (deterministic reductions; the overflowed chunk is redone from its start state).
-    if (info.capacity, info.node_capacity) == (info_ref.capacity, info_ref.node_capacity):
+    if (info.capacity, info.node_capacity, info.block_capacity) == (
+            info_ref.capacity, info_ref.node_capacity, info_ref.block_capacity):
         np.testing.assert_allclose(np.asarray(s1.x), np.asarray(s_ref.x), atol=1e-12)
     assert info.reached_rest
     # Same capacities again: no new compilation.
     mid = run_mod.TRACE_COUNT["chunk"]
     again = dict(chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
-                 node_capacity=info.node_capacity, verbose=False)
+                 node_capacity=info.node_capacity, block_capacity=info.block_capacity,
+                 wall_capacity=info.wall_capacity, verbose=False)
     s_again = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # Every growth compiles new shapes, and on the CPU each program holds ~1,000 memory

@@ -1,0 +1,203 @@
+"""The narrow and wall phases' culling drops no node that can touch.
+
+The culling (node blocks, the host's bounding sphere and its `solid_cover`) only decides
+which nodes are looked up; a node it drops must not be able to penetrate. Checked against
+the same evaluation with the culling switched off (a huge bounding radius and no cover,
+so every node of every listed pair is looked up): the force sums contain the same nonzero
+terms in the same order, so they agree to round-off of float64 sums.
+"""
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+from granjax import dem
+from granjax.dem import contact, walls
+from granjax.shape import capsule, ellipse, ellipsoid, levelset, three_disk_clump
+from granjax.shape.templates import NODE_BLOCK, block_order, solid_cover, stack
+
+R = 1e-3
+
+
+def _unculled(tmpl):
+    """The same templates with culling that keeps every node (bounding radius ×1e3, no cover)."""
+    return tmpl.replace(radius=tmpl.radius * 1e3, cover_center=None, cover_radius=None)
+
+
+def _cluster(dim, n, rng, spread):
+    """n grain centres on a jittered lattice of pitch `spread` (overlapping for elongated grains)."""
+    side = int(np.ceil(n ** (1 / dim)))
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * dim, indexing="ij"), -1).reshape(-1, dim)[:n]
+    x = spread * (grid + 0.1 * rng.standard_normal(grid.shape))
+    if dim == 2:
+        ori = rng.uniform(0, 2 * np.pi, n)
+    else:
+        q = rng.standard_normal((n, 4))
+        ori = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return x, ori
+
+
+def _templates(kind):
+    if kind == "ellipse":
+        return ellipse(2 * R, R, n_nodes=96)
+    if kind == "mixed2d":
+        return stack([ellipse(2 * R, R, n_nodes=96), three_disk_clump(R, n_nodes=90)])
+    return ellipsoid(2 * R, R, R, n_nodes=402, spacing=R / 5)
+
+
+@pytest.mark.parametrize("kind,law", [("ellipse", "node"), ("mixed2d", "node"),
+                                      ("ellipsoid", "node"), ("ellipsoid", "point")])
+def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
+    tmpl = _templates(kind)
+    dim = tmpl.dim
+    n = 9 if dim == 2 else 8
+    x, ori = _cluster(dim, n, rng, 2.6 * R)
+    tid = np.arange(n) % tmpl.n_templates
+    s = dem.init_state(x, tmpl, orientation=ori, template=tid)
+    p = dem.make_params(dim, dt=1e-7, k_n=1e9 if law == "node" else 1e4, law=law,
+                        gravity=[0.0] * dim)
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c = bp.build(s, p)
+    culled = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
+    full_t = _unculled(tmpl)
+    total = c.capacity * 2 * tmpl.max_nodes
+    k = -(-tmpl.max_nodes // NODE_BLOCK[dim])
+    c_full = c.replace(node_capacity=total, block_capacity=c.capacity * 2 * k)
+    full = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))(s, c_full)
+    touching = np.asarray(full.delta) > 0
+    assert touching.sum() >= 4  # the lattice pitch makes several pairs overlap
+    assert int(culled.n_nodes) < int(full.n_nodes) / 5  # the culling does cull
+    # Same nonzero terms in the same order: float64 round-off only (1e-12 of the largest).
+    for f in ("f_el", "delta", "torque_i", "torque_j", "energy", "k_eff", "point"):
+        a, b = np.asarray(getattr(culled, f)), np.asarray(getattr(full, f))
+        scale = np.abs(b).max()
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * scale, err_msg=f)
+
+
+@pytest.mark.parametrize("make", [lambda: ellipse(3 * R, R, n_nodes=96),
+                                  lambda: capsule(2 * R, 0.5 * R, n_nodes=90),
+                                  lambda: ellipsoid(2 * R, R, 0.6 * R, spacing=R / 6)])
+def test_solid_cover_contains_the_interpolated_solid(make, rng):
+    tmpl = make()
+    d = tmpl.dim
+    centre, radius = np.asarray(tmpl.cover_center[0]), np.asarray(tmpl.cover_radius[0])
+    assert centre.shape[0] > 1  # elongated grains get more than the bounding sphere
+    shape = np.asarray(tmpl.grid_shape[0])
+    lo = np.asarray(tmpl.origin[0])
+    hi = lo + float(tmpl.spacing[0]) * (shape - 1)
+    pts = rng.uniform(lo, hi, (40000, d))
+    phi = jax.vmap(lambda y: levelset.value(tmpl.phi[0], tmpl.origin[0], tmpl.spacing[0], y,
+                                            tmpl.grid_shape[0]))(jnp.asarray(pts))
+    inside = np.asarray(phi) < 0
+    assert inside.sum() > 1000
+    d2 = np.sum((pts[:, None, :] - centre[None]) ** 2, -1)
+    covered = np.any(d2 < radius[None] ** 2, 1)
+    assert np.all(covered[inside])  # exact: cells with a corner Φ < 0 are inside a sphere
+    # and tighter than the bounding sphere: its volume, sampled uniformly in the ball
+    r = float(tmpl.radius[0])
+    u = rng.uniform(-r, r, (40000, d))
+    u = u[np.sum(u ** 2, -1) < r * r]
+    in_cover = np.any(np.sum((u[:, None, :] - centre[None]) ** 2, -1) < radius[None] ** 2, 1)
+    assert in_cover.mean() < 0.8
+
+
+def test_solid_cover_of_a_round_grain_is_its_bounding_sphere():
+    from granjax.shape import sphere
+
+    t = sphere(R)
+    np.testing.assert_array_equal(np.asarray(t.cover_center), np.zeros((1, 1, 3)))
+    assert float(t.cover_radius[0, 0]) == float(t.radius[0])
+
+
+def test_block_order_makes_compact_blocks(rng):
+    from granjax.shape.templates import fibonacci_sphere
+
+    nodes = fibonacci_sphere(402)
+    perm = block_order(nodes, 16)
+    assert sorted(perm.tolist()) == list(range(402))
+
+    def mean_block_radius(p):
+        r = []
+        for k in range(0, p.shape[0] - 16 + 1, 16):
+            b = p[k:k + 16]
+            c = 0.5 * (b.min(0) + b.max(0))
+            r.append(np.linalg.norm(b - c, axis=1).max())
+        return np.mean(r)
+
+    # 16 of 402 nodes cover 4 % of the unit sphere: a round patch would have radius 0.40;
+    # bisection cuts boxes, not discs (measured 0.51); consecutive nodes of a random order
+    # spread over the whole sphere (radius ~1)
+    assert mean_block_radius(nodes[perm]) < 0.6
+    assert mean_block_radius(nodes[rng.permutation(402)]) > 0.9
+    # make_template keeps weights with their nodes
+    from granjax.shape import sphere
+
+    t = sphere(R, n_nodes=402)
+    np.testing.assert_allclose(np.asarray(t.nodes[0]), R * nodes[perm], rtol=0, atol=1e-15)
+
+
+def _wall_reference(s, tmpl, p):
+    """Every node of every grain against every wall: (f_el [N, W, d], delta [N, W], energy)."""
+    from granjax.dem import laws
+    from granjax.dem.integrate import rotation_matrix
+
+    rot = jax.vmap(rotation_matrix)(s.orientation)
+    xw = s.x[:, None, :] + jnp.einsum("nab,mb->nma", rot, tmpl.nodes[0])  # [N, M, d]
+    sd, nrm = jax.vmap(lambda wall: jax.vmap(jax.vmap(
+        lambda y: walls.signed_distance(wall, y)))(xw))(p.walls)  # [W, N, M]
+    pen = jnp.maximum(-sd, 0.0)
+    if p.law == "node":
+        t, _, e = laws.traction(pen, p.k_n, p.hertz_exponent)
+        w = tmpl.node_weight[0]
+        f = jnp.sum((t * w)[..., None] * nrm, 2)
+        energy = jnp.sum(e * w, 2)
+        delta = pen.max(2)
+    else:
+        k = jnp.argmax(pen, 2)
+        delta = jnp.take_along_axis(pen, k[..., None], 2)[..., 0]
+        nk = jnp.take_along_axis(nrm, k[..., None, None], 2)[..., 0, :]
+        f = p.k_n * delta[..., None] * nk
+        energy = 0.5 * p.k_n * delta ** 2
+    return (np.asarray(jnp.transpose(f, (1, 0, 2))), np.asarray(delta.T), np.asarray(energy.T))
+
+
+def test_wall_phase_culling_keeps_every_contributing_node(rng):
+    tmpl = ellipsoid(2 * R, R, R, spacing=R / 5)
+    n = 6
+    x, ori = _cluster(3, n, rng, 4.5 * R)
+    # even grains press into the floor by 2 % of R at their lowest node, odd ones float 0.3 R
+    from granjax.dem.integrate import rotation_matrix
+
+    low = np.array([np.min(np.asarray(rotation_matrix(jnp.asarray(q)) @ tmpl.nodes[0].T)[2])
+                    for q in ori])
+    x[:, 2] = -low + np.where(np.arange(n) % 2 == 0, -0.02, 0.3) * R
+    box = walls.box([-3 * R, -3 * R, 0.0], [12 * R, 12 * R, 20 * R], open_top=True)
+    k = -(-tmpl.max_nodes // NODE_BLOCK[3])
+    for law in ("node", "point"):
+        p = dem.make_params(3, dt=1e-7, k_n=1e9 if law == "node" else 1e4, law=law,
+                            gravity=[0.0, 0.0, -9.81], walls=box)
+        s = dem.init_state(x, tmpl, orientation=ori)
+        culled = contact.wall_phase(s, tmpl, p, n * box.n_walls * k)
+        assert int(culled.n_nodes) < n * box.n_walls * k / 4  # the culling does cull
+        f, delta, energy = _wall_reference(s, tmpl, p)
+        assert np.sum(delta > 0) >= n // 2
+        # float64 sums of the same nonzero terms (the reference sums in another order)
+        for name, a, b in (("f_el", culled.f_el, f), ("delta", culled.delta, delta),
+                           ("energy", culled.energy, energy)):
+            np.testing.assert_allclose(np.asarray(a), b, rtol=0, atol=1e-12 * np.abs(b).max(),
+                                       err_msg=name)
+
+
+def test_block_buffer_overflow_reallocates_and_matches(rng):
+    tmpl = ellipse(2 * R, R, n_nodes=96)
+    x, ori = _cluster(2, 9, rng, 2.6 * R)
+    s = dem.init_state(x, tmpl, orientation=ori)
+    p = dem.make_params(2, dt=1e-7, k_n=1e9, gravity=[0.0, 0.0])
+    kw = dict(n_steps=40, until_rest=False, chunk=40, check_dt=False, check_overlap=False,
+              verbose=False)
+    small = dem.run(s, tmpl, p, block_capacity=1, **kw)
+    big = dem.run(s, tmpl, p, **kw)
+    assert any(r[0] == "blocks" and r[1] == 1 for r in small[2].reallocations)
+    assert small[2].block_capacity > 1
+    np.testing.assert_array_equal(np.asarray(small[0].x), np.asarray(big[0].x))
