@@ -171,6 +171,60 @@ def phi_value_and_grad(templates, t, y, smooth: bool = False):
     return jax.value_and_grad(lambda p: phi_value(templates, t, p, smooth))(y)
 
 
+def phi_lookup_linear(templates, t, y):
+    """(Φ [S], ∇Φ [S, d]) of the (bi/tri)linear interpolant at body-frame points y [S, d] of
+    templates t [S] (int array, or None for template 0): the narrow phase's batched lookup.
+
+    Same values and gradients as ``vmap(phi_value_and_grad)`` (tested), computed in
+    structure-of-arrays form: one gather per grid corner from the flattened grids and the
+    interpolation and its analytic gradient as elementwise arithmetic on [S] vectors (XLA
+    on the CPU vectorises those, not the reductions over tiny trailing axes that the
+    per-point form lowers to). Outside the valid grid Φ continues as Φ(x_c) + |y − x_c|.
+    """
+    s_count, d = y.shape
+    phi = templates.phi
+    g = phi.shape[1:]
+    flat = phi.reshape(-1)
+    if t is None:
+        org = [templates.origin[0, k] for k in range(d)]
+        h = templates.spacing[0]
+        n = [templates.grid_shape[0, k] for k in range(d)]
+        base = jnp.zeros((s_count,), jnp.int32)
+    else:
+        org = [templates.origin[t, k] for k in range(d)]
+        h = templates.spacing[t]
+        n = [templates.grid_shape[t, k] for k in range(d)]
+        base = t.astype(jnp.int32) * int(np.prod(g))
+    u = [(y[:, k] - org[k]) / h for k in range(d)]
+    uc = [jnp.clip(u[k], 0.0, (n[k] - 1).astype(u[k].dtype)) for k in range(d)]
+    i0 = [jnp.clip(jnp.floor(uc[k]), 0, n[k] - 2).astype(jnp.int32) for k in range(d)]
+    f = [uc[k] - i0[k] for k in range(d)]
+    stride = [int(np.prod(g[k + 1:])) for k in range(d)]
+    idx = base + sum(i0[k] * stride[k] for k in range(d))
+    corner = {off: flat[idx + sum(o * stride[k] for k, o in enumerate(off))]
+              for off in np.ndindex(*(2,) * d)}
+    # interpolate axis by axis from the last; carry ∂/∂f of the axes already eliminated
+    vals = {off: (corner[off], [None] * d) for off in corner}
+    for k in reversed(range(d)):
+        nxt = {}
+        for off in {o[:k] for o in vals}:
+            (a, ga), (b, gb) = vals[off + (0,)], vals[off + (1,)]
+            grad = [None if ga[m] is None else ga[m] + f[k] * (gb[m] - ga[m]) for m in range(d)]
+            grad[k] = b - a
+            nxt[off] = (a + f[k] * (b - a), grad)
+        vals = nxt
+    value, gf = vals[()]
+    # d/dy: 1/h per axis inside the grid, 0 along axes where y was clamped (as jnp.clip's
+    # derivative); the outside continuation adds h|u − u_c| and its gradient
+    e = [u[k] - uc[k] for k in range(d)]
+    sq = sum(ek * ek for ek in e)
+    ok = sq > 0
+    dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, dist, 1.0), 0.0)
+    grad = [jnp.where(e[k] == 0, gf[k] / h, 0.0) + e[k] * inv for k in range(d)]
+    return value + h * dist, jnp.stack(grad, -1)
+
+
 # ------------------------------------------------------------------------------ frames
 def _frames(state):
     return jax.vmap(rotation_matrix)(state.orientation)
@@ -554,6 +608,23 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius, period=None)
 
 
 # ------------------------------------------------------------------------------ narrow phase
+def _sq_dist(a, b):
+    """|a − b|² over the last (coordinate) axis, summed component by component: an elementwise
+    loop for XLA on the CPU, where a reduction over a trailing axis of 2 or 3 is not vectorised."""
+    out = 0.0
+    for k in range(a.shape[-1]):
+        diff = a[..., k] - b[..., k]
+        out = out + diff * diff
+    return out
+
+
+def _rotate(r, v, transpose: bool = False):
+    """R v (or Rᵀ v) for stacked R [..., d, d] and v [..., d], component by component."""
+    d = v.shape[-1]
+    el = (lambda a, b: r[..., b, a]) if transpose else (lambda a, b: r[..., a, b])
+    return jnp.stack([sum(el(a, b) * v[..., b] for b in range(d)) for a in range(d)], -1)
+
+
 def _node_blocks(templates):
     """Nodes in blocks of B = NODE_BLOCK[d] consecutive nodes: ([T, K, B, d], mask [T, K, B],
     block centre [T, K, d], block radius [T, K]) with the bounding sphere of each block's real
@@ -613,11 +684,11 @@ def _cull_blocks(state, pairs, templates, frames, margin, shift=None):
     _, _, centre, rho = _node_blocks(templates)
     cen, r = centre[tq], rho[tq]  # [P, 2, K, d], [P, 2, K]
     lim = reach[..., None] + r  # [P, 2, K]
-    mask = jnp.sum((cen - dvec[:, :, None, :]) ** 2, -1) < lim * lim
+    mask = _sq_dist(cen, dvec[:, :, None, :]) < lim * lim
     if cover is not None:
         cq, cr = cover
         rr = cr[:, :, None, :] + r[..., None]  # [P, 2, K, S]
-        d2 = jnp.sum((cen[:, :, :, None, :] - cq[:, :, None, :, :]) ** 2, -1)
+        d2 = _sq_dist(cen[:, :, :, None, :], cq[:, :, None, :, :])
         mask = mask & jnp.any((d2 < rr * rr) & (rr > 0), -1)
     mask = mask & (r >= 0) & valid[:, None, None]
     return mask, (q, hgr, th, tq, dvec, reach, cover)
@@ -626,10 +697,10 @@ def _cull_blocks(state, pairs, templates, frames, margin, shift=None):
 def _node_test(p, nmask, dvec, reach, cover):
     """Node mask for query-frame nodes p [R, B, d] of rows with dvec [R, d], reach [R] and
     cover ([R, S, d], [R, S]) (or None): inside the host's bounding sphere and its cover."""
-    ok = jnp.sum((p - dvec[:, None, :]) ** 2, -1) < (reach * reach)[:, None]
+    ok = _sq_dist(p, dvec[:, None, :]) < (reach * reach)[:, None]
     if cover is not None:
         cq, cr = cover
-        d2 = jnp.sum((p[:, :, None, :] - cq[:, None, :, :]) ** 2, -1)  # [R, B, S]
+        d2 = _sq_dist(p[:, :, None, :], cq[:, None, :, :])  # [R, B, S]
         ok = ok & jnp.any(d2 < (cr * cr)[:, None, :], -1)
     return ok & nmask
 
@@ -718,15 +789,19 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         s_p = shift[pair]
         x_q = x_q + jnp.where((direction == 1)[:, None], s_p, 0.0)
         x_h = x_h + jnp.where((direction == 0)[:, None], s_p, 0.0)
-    x_s = x_q + jnp.einsum("sab,sb->sa", frames[query], p_s)
-    y_s = jnp.einsum("sba,sb->sa", frames[host], x_s - x_h)
-    if templates.n_templates == 1:
+    f_h = frames[host]
+    x_s = x_q + _rotate(frames[query], p_s)
+    y_s = _rotate(f_h, x_s - x_h, transpose=True)
+    if not params.smooth:
+        phi_s, g_s = phi_lookup_linear(templates, None if templates.n_templates == 1
+                                       else th.reshape(-1)[slot], y_s)
+    elif templates.n_templates == 1:
         phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
     else:
         th_s = th.reshape(-1)[slot]
         phi_s, g_s = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, params.smooth)
                               )(th_s, y_s)
-    n_s = jnp.einsum("sab,sb->sa", frames[host], g_s)  # world ∇Φ_host, outward of the host
+    n_s = _rotate(f_h, g_s)  # world ∇Φ_host, outward of the host
     pen = jnp.where(good, laws.penetration(phi_s, params.smooth_eps), 0.0)
     sign = jnp.where(direction == 0, 1.0, -1.0)[:, None]
     xi = state.x[contacts.pairs[:, 0].clip(0, state.n_grains - 1)]
@@ -792,7 +867,7 @@ def _wall_reach(state, templates, walls, margin):
     _, _, centre, rho = _node_blocks(templates)
     frames = jax.lax.stop_gradient(_frames(state))
     x = jax.lax.stop_gradient(state.x)
-    cen = x[:, None, :] + jnp.einsum("nab,nkb->nka", frames, centre[state.template])  # [N, K, d]
+    cen = x[:, None, :] + _rotate(frames[:, None], centre[state.template])  # [N, K, d]
     s, _ = jax.vmap(lambda wall: jax.vmap(jax.vmap(lambda p: walls_mod.signed_distance(wall, p)))(
         cen))(walls)  # [W, N, K]
     r = rho[state.template]  # [N, K]
@@ -843,7 +918,7 @@ def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
     nmask = mb[tg, bk] & good[:, None]
     frames = _frames(state)
     xg = state.x[gi]
-    xw = xg[:, None, :] + jnp.einsum("kab,kmb->kma", frames[gi], nodes)  # [K', B, d]
+    xw = xg[:, None, :] + _rotate(frames[gi][:, None], nodes)  # [K', B, d]
     wall_k = jax.tree_util.tree_map(lambda a: a[wi], wl)
     s, nrm = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
                       )(wall_k, xw)  # [K', B], [K', B, d]

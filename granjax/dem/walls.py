@@ -136,13 +136,16 @@ def signed_distance(walls_one, x):
     """
     kind, p, a = walls_one.kind, walls_one.point, walls_one.axis
     r = x - p
-    # plane
-    s_plane = jnp.dot(r, a)
-    # cylinder / frustum: radial part (in 2D the whole offset is radial)
     d = x.shape[-1]
-    z = jnp.dot(r, a)
+    # (sums written out: under vmap a reduction over the trailing 2 or 3 coordinates is
+    # not vectorised by XLA on the CPU, elementwise arithmetic is)
+    dot = lambda u, v: sum(u[..., k] * v[..., k] for k in range(d))
+    # plane
+    s_plane = dot(r, a)
+    # cylinder / frustum: radial part (in 2D the whole offset is radial)
+    z = s_plane
     rperp = r - z * a if d == 3 else r
-    rho_sq = jnp.sum(rperp * rperp)
+    rho_sq = dot(rperp, rperp)
     ok = rho_sq > 0
     rho = jnp.where(ok, jnp.sqrt(jnp.where(ok, rho_sq, 1.0)), 0.0)
     rhat = jnp.where(ok, rperp / jnp.where(ok, rho, 1.0), jnp.zeros_like(r))

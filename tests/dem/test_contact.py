@@ -8,7 +8,7 @@ import pytest
 from scipy.integrate import quad
 
 from granjax import dem
-from granjax.dem import walls
+from granjax.dem import contact, walls
 from granjax.dem.contact import carry_history
 from granjax.shape import disk, sphere, stack
 from granjax.shape.library import ellipse, ellipsoid
@@ -144,3 +144,32 @@ def test_history_carry_over_by_key():
     new = jnp.array([[0, 5], [1, 2], [2, 3], [4, 9], [n, n], [n, n]], jnp.int32)
     out = np.asarray(carry_history(new, old, ft, n))
     np.testing.assert_array_equal(out, [[3, 4], [0, 0], [5, 6], [7, 8], [0, 0], [0, 0]])
+
+
+@pytest.mark.parametrize("kind", ["ellipse", "stack2d", "ellipsoid"])
+def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
+    # The narrow phase's structure-of-arrays lookup (contact.phi_lookup_linear) against
+    # vmap(phi_value_and_grad), inside and outside the valid grids, with several templates
+    # of different grid shapes, and its gradient with respect to the level-set values:
+    # the same arithmetic in another order, so float64 round-off (1e-12 relative).
+    from granjax.shape import ellipse, ellipsoid, three_disk_clump
+    from granjax.shape.templates import stack
+
+    r = 1e-3
+    tm = {"ellipse": lambda: ellipse(2 * r, r, n_nodes=64),
+          "stack2d": lambda: stack([ellipse(2 * r, r, n_nodes=64), three_disk_clump(r, n_nodes=60)]),
+          "ellipsoid": lambda: ellipsoid(2 * r, r, r)}[kind]()
+    d, nt = tm.dim, tm.n_templates
+    y = jnp.asarray(rng.uniform(-4 * r, 4 * r, (2000, d)))  # beyond the grids too
+    t = jnp.asarray(rng.integers(0, nt, 2000))
+    tt = t if nt > 1 else jnp.zeros(2000, int)
+    per_point = lambda tmpl: jax.vmap(lambda a, b: contact.phi_value_and_grad(tmpl, a, b))(tt, y)
+    batched = lambda tmpl: contact.phi_lookup_linear(tmpl, t if nt > 1 else None, y)
+    (va, ga), (vb, gb) = batched(tm), per_point(tm)
+    outside = np.any(np.abs(np.asarray(y)) > 3 * r, 1)
+    assert outside.sum() > 100
+    np.testing.assert_allclose(np.asarray(va), np.asarray(vb), rtol=0, atol=1e-12 * r)
+    np.testing.assert_allclose(np.asarray(ga), np.asarray(gb), rtol=0, atol=1e-12)
+    loss = lambda f: lambda ph: jnp.sum(f(tm.replace(phi=ph))[1] ** 2) + jnp.sum(f(tm.replace(phi=ph))[0])
+    da, db = jax.grad(loss(batched))(tm.phi), jax.grad(loss(per_point))(tm.phi)
+    np.testing.assert_allclose(np.asarray(da), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
