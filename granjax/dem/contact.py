@@ -801,6 +801,9 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         th_s = th.reshape(-1)[slot]
         phi_s, g_s = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, params.smooth)
                               )(th_s, y_s)
+    # Materialise the lookups: without the barrier XLA fuses the corner gathers into every
+    # consumer of Φ and the normal (the node law has several) and repeats them there.
+    phi_s, g_s = jax.lax.optimization_barrier((phi_s, g_s))
     n_s = _rotate(f_h, g_s)  # world ∇Φ_host, outward of the host
     pen = jnp.where(good, laws.penetration(phi_s, params.smooth_eps), 0.0)
     sign = jnp.where(direction == 0, 1.0, -1.0)[:, None]
@@ -825,11 +828,11 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         point = seg(fabs[:, None] * c_s) / jnp.where(fsum > 0, fsum, 1.0)[:, None]
         ti = seg(cross(c_s - xi[pair], f_i))
         tj = seg(cross(c_s - xj[pair], -f_i))
+        k_eff = seg(k_node)
+        energy = seg(energy_node)
         dmax = jax.ops.segment_max(pen, slot, num_segments=2 * p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0).reshape(p, 2)
         delta = dmax.mean(1)
-        k_eff = seg(k_node)
-        energy = seg(energy_node)
     else:  # point law: the single deepest node of both directions, bare spring k_n δ
         dmax = jax.ops.segment_max(pen, pair, num_segments=p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0)
