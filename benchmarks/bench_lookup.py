@@ -5,8 +5,10 @@ body-frame points (float32 and float64), in one command:
 
 * ``C``: a plain ``-O3 -march=native`` loop (gcc, built here into a temp dir, called
   through ctypes), one thread — the issue's reference (~6e8 lookups/s/core);
-* ``granjax lookup``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (what the
-  narrow phase runs per culled-in node);
+* ``granjax lookup``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (the per-point
+  form, used with the smooth interpolant);
+* ``granjax batched``: ``contact.phi_lookup_linear`` (structure of arrays: what the narrow
+  phase runs per culled-in node with the linear interpolant);
 * ``granjax narrow phase``: lookups per second inside a full node-law force evaluation
   (`contact.narrow_phase` on a dense 2D lattice of 900 disks), i.e. with the culling,
   compaction, frame transforms and segment sums around each lookup.
@@ -115,9 +117,16 @@ def run(dtype: str, n_points: int, lib) -> dict:
     gerr = float(np.max(np.abs(np.asarray(grad) - out[:, 1:])))
     if err > tol or gerr > 1e3 * tol:
         raise SystemExit(f"C and granjax lookups disagree: |ΔΦ| {err:.3g}, |Δ∇Φ| {gerr:.3g}")
+    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear)
+    fb = jax.jit(lambda pts: contact.phi_lookup_linear(tmpl, None, pts))
+    vb, gb = jax.block_until_ready(fb(yj))
+    if float(np.max(np.abs(np.asarray(vb) - out[:, 0]))) > tol:
+        raise SystemExit("C and granjax batched lookups disagree")
+    t_b = best_of(lambda: jax.block_until_ready(fb(yj)))
     return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,
             "jax_per_s": n_points / t_j, "jax_compile_s": t_compile,
-            "ratio": (n_points / t_j) / (n_points / t_c), "max_dphi": err}
+            "ratio": (n_points / t_j) / (n_points / t_c), "max_dphi": err,
+            "batched_per_s": n_points / t_b, "batched_ratio": t_c / t_b}
 
 
 def narrow(dtype: str, steps: int = 20) -> dict:
@@ -156,8 +165,9 @@ def main():
             with tempfile.TemporaryDirectory() as tmp:
                 r = run(a.dtype, a.points, build_c(tmp))
             print(f"lookup {r['dtype']}: C loop {r['c_per_s']:.3g}/s (1 thread), granjax "
-                  f"{r['jax_per_s']:.3g}/s (compile {r['jax_compile_s']:.2f} s), granjax / C = "
-                  f"{r['ratio']:.2f}  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
+                  f"vmap {r['jax_per_s']:.3g}/s (compile {r['jax_compile_s']:.2f} s), granjax / C = "
+                  f"{r['ratio']:.2f}; batched (narrow phase) {r['batched_per_s']:.3g}/s, "
+                  f"/ C = {r['batched_ratio']:.2f}  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
         else:
             r = narrow(a.dtype)
             print(f"narrow phase {r['dtype']}: {r['ms']:.2f} ms per evaluation, "
