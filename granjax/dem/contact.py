@@ -55,6 +55,14 @@ from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import cross, rotation_matrix
 from granjax.shape.templates import NODE_BLOCK
 
+# Automatic buffer sizes (BroadPhase) for a run that starts as a gas and packs: pair slots
+# ½ N c V_ball(2 r̄ + skin) / v̄, with c = DENSE_FILL. Calibrated on YADE's rest states
+# (skin 0.2 r̄, N = 50…400): pairs in reach per grain 2.0–2.6 (spheres), 6.5–8.7 (2:1
+# ellipsoids), which c = 0.6 covers with 25 % room at N = 400 (3.2, 12.5); in 2D a
+# hexagonal disk packing has 2.9, c = 1.2 gives 2.9. BLOCKS_PER_PAIR: node blocks in reach
+# per pair slot there (3D: 5.5–7.2 per pair, 1.25 pairs per slot; 2D hexagonal disks: 3.1).
+DENSE_FILL = {2: 1.2, 3: 0.6}
+BLOCKS_PER_PAIR = {2: 4, 3: 6}
 SOFT_MARGIN = 40.0  # softplus(−40) ≈ 4e-18: culling beyond Φ > 40 ε drops nothing that matters
 
 
@@ -345,6 +353,10 @@ class BroadPhase:
         self.node_capacity = node_capacity
         self.block_capacity = block_capacity
         self.wall_capacity = wall_capacity
+        # Buffers the user did not size are sized here for the dense state a run heads for
+        # (see `build` and `grow`); user-given sizes are kept and grown only on overflow.
+        self.auto = {"pairs": capacity is None, "nodes": node_capacity is None,
+                     "blocks": block_capacity is None, "walls": wall_capacity is None}
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.radius)))
         self.cutoff = 2 * self.r_max + self.skin
@@ -472,6 +484,9 @@ class BroadPhase:
             _, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=1,
                                     period=period)
             cap = max(int(math.ceil(1.25 * int(needed))) + 2, state.dim * n if n > 1 else 1)
+            dense = self._dense_pairs(state)
+            if cap < 0.5 * dense:  # a gas now: room for the packing it may become
+                cap = dense
             self.capacity = cap
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
                                     period=period)
@@ -480,6 +495,7 @@ class BroadPhase:
             print(f"[granjax.dem] contact list overflow: {int(needed)} pairs needed, capacity "
                   f"{cap}; reallocating with capacity {new_cap}")
             self.reallocations.append(("pairs", cap, new_cap))
+            self._scale_auto(new_cap / cap)
             self.capacity = cap = new_cap
             pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin,
                                         capacity=cap, period=period)
@@ -495,10 +511,15 @@ class BroadPhase:
         if self.node_capacity is None or self.block_capacity is None:
             n_blk, cnt = (int(v) for v in self._count_nodes(state, pairs, self.templates,
                                                             smooth_margin=margin, period=period))
-            if self.node_capacity is None:
-                self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128)
             if self.block_capacity is None:
-                self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32)
+                self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
+                                          BLOCKS_PER_PAIR[d] * cap)
+            if self.node_capacity is None:
+                # nodes per block in reach are a property of the shapes: measured now where
+                # enough blocks are in reach, else learned at the first overflow (`grow`)
+                per_block = cnt / n_blk if n_blk >= 0.1 * self.block_capacity else 0.0
+                self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128,
+                                         int(math.ceil(per_block * self.block_capacity)))
         n_wall_slots = n * w * -(-self.templates.max_nodes // NODE_BLOCK[state.dim])
         if self.wall_capacity is None:
             # (grain, wall, node block) triples within reach now or after a skin's motion,
@@ -524,27 +545,72 @@ class BroadPhase:
         """Adopt the neighbour list a compiled chunk ended with (after ``device_rebuild``)."""
         self._nbrs = nbrs
 
-    def grow_nodes(self, needed: int):
-        new = int(math.ceil(1.5 * needed)) + 64
-        print(f"[granjax.dem] narrow-phase node buffer overflow: {needed} nodes needed, "
-              f"capacity {self.node_capacity}; reallocating with capacity {new}")
-        self.reallocations.append(("nodes", self.node_capacity, new))
-        self.node_capacity = new
+    def _dense_pairs(self, state) -> int:
+        """Pair slots a dense packing of these grains needs: ½ N c V_ball(2 r̄ + skin) / v̄.
 
-    def grow_blocks(self, needed: int):
-        new = int(math.ceil(1.5 * needed)) + 16
-        print(f"[granjax.dem] narrow-phase block buffer overflow: {needed} node blocks needed, "
-              f"capacity {self.block_capacity}; reallocating with capacity {new}")
-        self.reallocations.append(("blocks", self.block_capacity, new))
-        self.block_capacity = new
+        Bounding spheres within reach per grain where grains fill the space around one
+        at density c / v̄ (``DENSE_FILL``, calibrated on packings at rest: see the
+        constant). A gas gets this many slots from the start, which spares the run the
+        pair-list reallocations (each a recompile) as it packs.
+        """
+        act = np.asarray(state.active, bool)
+        n = int(act.sum())
+        if n < 2:
+            return 1
+        d = state.dim
+        tid = np.asarray(state.template)[act]
+        r = float(np.mean(np.asarray(self.templates.radius)[tid]))
+        v = float(np.mean(np.asarray(self.templates.volume)[tid]))
+        ball = math.pi * (2 * r + self.skin) ** 2 if d == 2 else \
+            4.0 / 3.0 * math.pi * (2 * r + self.skin) ** 3
+        return int(math.ceil(0.5 * n * DENSE_FILL[d] * ball / v))
 
-    def grow_walls(self, needed: int):
-        new = int(math.ceil(1.5 * needed)) + 16
-        print(f"[granjax.dem] wall-phase buffer overflow: {needed} (grain, wall, node block) "
-              f"triples within reach, "
-              f"capacity {self.wall_capacity}; reallocating with capacity {new}")
-        self.reallocations.append(("walls", self.wall_capacity, new))
-        self.wall_capacity = new
+    def _scale_auto(self, factor: float) -> None:
+        """The pair list grew by ``factor``: grow the automatic narrow-phase buffers with it
+        (the chunk recompiles for the new pair capacity anyway)."""
+        for kind, attr in (("nodes", "node_capacity"), ("blocks", "block_capacity")):
+            if self.auto[kind] and getattr(self, attr) is not None:
+                setattr(self, attr, int(math.ceil(factor * getattr(self, attr))))
+
+    def grow(self, n_nodes: int, n_blocks: int | None, n_walls: int) -> bool:
+        """Grow the node / block / wall buffers that the needs of a chunk overflow; True if any.
+
+        An overflowed buffer gets 1.5 × the need. Automatic buffers (not sized by the
+        user) grow further, as every growth recompiles the chunk: the node buffer to the
+        nodes per block just measured × the block buffer, the wall buffer at least
+        doubles, and an automatic buffer filled over ¾ grows along with any other
+        (one recompile instead of two).
+        """
+        need = {"nodes": int(n_nodes), "blocks": None if n_blocks is None else int(n_blocks),
+                "walls": int(n_walls)}
+        attr = {"nodes": "node_capacity", "blocks": "block_capacity", "walls": "wall_capacity"}
+        what = {"nodes": "narrow-phase node buffer overflow: {} nodes needed",
+                "blocks": "narrow-phase block buffer overflow: {} node blocks needed",
+                "walls": "wall-phase buffer overflow: {} (grain, wall, node block) triples "
+                         "within reach"}
+        pad = {"nodes": 64, "blocks": 16, "walls": 16}
+        over = [k for k in ("blocks", "nodes", "walls")
+                if need[k] is not None and need[k] > getattr(self, attr[k])]
+        if not over:
+            return False
+        full = [k for k in ("blocks", "nodes", "walls") if k not in over and self.auto[k]
+                and need[k] is not None and need[k] > 0.75 * getattr(self, attr[k])]
+        for k in over + full:
+            old = getattr(self, attr[k])
+            new = int(math.ceil(1.5 * need[k])) + pad[k]
+            if self.auto[k] and k == "walls":
+                new = max(new, 2 * old)
+            if self.auto[k] and k == "nodes" and need["blocks"]:
+                blocks = max(self.block_capacity,
+                             int(math.ceil(1.5 * need["blocks"])) + pad["blocks"]
+                             if "blocks" in over + full else 0)
+                new = max(new, int(math.ceil(need[k] / need["blocks"] * blocks)))
+            if k in over:
+                print(f"[granjax.dem] {what[k].format(need[k])}, capacity {old}; "
+                      f"reallocating with capacity {new}")
+            self.reallocations.append((k, old, new))
+            setattr(self, attr[k], new)
+        return True
 
 
 def wall_domain(walls):
@@ -790,7 +856,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         x_q = x_q + jnp.where((direction == 1)[:, None], s_p, 0.0)
         x_h = x_h + jnp.where((direction == 0)[:, None], s_p, 0.0)
     f_h = frames[host]
-    x_s = x_q + _rotate(frames[query], p_s)
+    r_s = _rotate(frames[query], p_s)  # the node about its grain's centre, world frame
+    x_s = x_q + r_s
     y_s = _rotate(f_h, x_s - x_h, transpose=True)
     if not params.smooth:
         phi_s, g_s = phi_lookup_linear(templates, None if templates.n_templates == 1
@@ -811,7 +878,6 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     xj = state.x[contacts.pairs[:, 1].clip(0, state.n_grains - 1)]
     if periodic:
         xj = xj + shift  # the image of j nearest i
-    seg = lambda v: jax.ops.segment_sum(v, pair, num_segments=p, indices_are_sorted=True)
     if params.law == "node":
         t, dtdp, e_dens = laws.traction(pen, params.k_n, params.hertz_exponent)
         active_w = jnp.where(good, 0.5 * w_s, 0.0)
@@ -820,16 +886,29 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         f_q = (t * active_w)[:, None] * n_s
         k_node = dtdp * on * active_w
         energy_node = e_dens * active_w
-        c_s = x_s + 0.5 * pen[:, None] * n_s
         f_i = sign * f_q
-        f_el = seg(f_i)
         fabs = laws.safe_sqrt(jnp.sum(f_q * f_q, -1))
-        fsum = seg(fabs)
-        point = seg(fabs[:, None] * c_s) / jnp.where(fsum > 0, fsum, 1.0)[:, None]
-        ti = seg(cross(c_s - xi[pair], f_i))
-        tj = seg(cross(c_s - xj[pair], -f_i))
-        k_eff = seg(k_node)
-        energy = seg(energy_node)
+        # One segment sum of every per-node column, per pair direction (seven separate
+        # sums over the pairs cost 8 of the 15.7 ms of the node-law ellipsoid narrow phase
+        # on the CPU). Arms about the query grain's centre (a grain size: no cancellation
+        # in float32); with r = x_j − x_i and per direction a = 0 (query i), 1 (query j):
+        # τ_i = Σ_a A_a + r × F_1, τ_j = −Σ_a A_a + r × F_0, A_a = Σ arm × f_i, F_a = Σ f_i.
+        arm = r_s + 0.5 * pen[:, None] * n_s  # the contact point c_s − x_query
+        cxf = cross(arm, f_i)  # [cap] in 2D (the z-component), [cap, 3] in 3D
+        cols = jax.ops.segment_sum(
+            jnp.concatenate([f_i, fabs[:, None], fabs[:, None] * arm, cxf.reshape(cap, -1),
+                             k_node[:, None], energy_node[:, None]], 1),
+            slot, num_segments=2 * p, indices_are_sorted=True).reshape(p, 2, -1)
+        f_dir, fs_dir, b_dir = cols[..., :d], cols[..., d], cols[..., d + 1:2 * d + 1]
+        a_sum = cols[..., 2 * d + 1:-2].sum(1).reshape((p,) + cxf.shape[1:])
+        r = xj - xi
+        f_el = f_dir.sum(1)
+        ti = a_sum + cross(r, f_dir[:, 1])
+        tj = cross(r, f_dir[:, 0]) - a_sum
+        fsum = fs_dir.sum(1)
+        point = jnp.where((fsum > 0)[:, None], xi + (b_dir.sum(1) + fs_dir[:, 1:] * r)
+                          / jnp.where(fsum > 0, fsum, 1.0)[:, None], 0.0)
+        k_eff, energy = cols[..., -2].sum(1), cols[..., -1].sum(1)
         dmax = jax.ops.segment_max(pen, slot, num_segments=2 * p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0).reshape(p, 2)
         delta = dmax.mean(1)
@@ -921,13 +1000,13 @@ def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
     nmask = mb[tg, bk] & good[:, None]
     frames = _frames(state)
     xg = state.x[gi]
-    xw = xg[:, None, :] + _rotate(frames[gi][:, None], nodes)  # [K', B, d]
+    rw = _rotate(frames[gi][:, None], nodes)  # [K', B, d] about the grain's centre
+    xw = xg[:, None, :] + rw
     wall_k = jax.tree_util.tree_map(lambda a: a[wi], wl)
     s, nrm = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
                       )(wall_k, xw)  # [K', B], [K', B, d]
     ok = nmask
     pen = jnp.where(ok, laws.penetration(s, params.smooth_eps), 0.0)
-    xc = xg[:, None, :]
     npair = n * nw
     row = jnp.where(good, pair, npair)  # padding → an extra segment that is dropped
     seg = lambda v: jax.ops.segment_sum(v, row, num_segments=npair + 1,
@@ -938,14 +1017,20 @@ def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
         on = (jax.nn.sigmoid(-s / params.smooth_eps) if params.smooth_eps > 0
               else (pen > 0).astype(pen.dtype))
         f = (t * wgt)[..., None] * nrm
-        c = xw + 0.5 * pen[..., None] * nrm
-        f_el = seg(f.sum(1))
+        arm = rw + 0.5 * pen[..., None] * nrm  # contact point − grain centre
         fabs = laws.safe_sqrt(jnp.sum(f * f, -1))
-        fsum = seg(fabs.sum(1))
-        point = seg((fabs[..., None] * c).sum(1)) / jnp.where(fsum > 0, fsum, 1.0)[..., None]
-        ti = seg(cross(c - xc, f).sum(1))
-        k_eff = seg((dtdp * on * wgt).sum(1))
-        energy = seg((e_dens * wgt).sum(1))
+        tq = cross(arm, f).sum(1)  # [K'] in 2D, [K', 3] in 3D
+        # one segment sum of every column (one pass over the sorted triples)
+        cols = seg(jnp.concatenate([f.sum(1), fabs.sum(1)[:, None],
+                                    (fabs[..., None] * arm).sum(1), tq.reshape(cap, -1),
+                                    (dtdp * on * wgt).sum(1)[:, None],
+                                    (e_dens * wgt).sum(1)[:, None]], 1))
+        f_el, fsum = cols[:, :d], cols[:, d]
+        xgw = jnp.repeat(state.x, nw, axis=0)  # the grain of each (grain, wall) row
+        point = jnp.where((fsum > 0)[:, None], xgw + cols[:, d + 1:2 * d + 1]
+                          / jnp.where(fsum > 0, fsum, 1.0)[:, None], 0.0)
+        ti = cols[:, 2 * d + 1:-2].reshape((npair,) + tq.shape[1:])
+        k_eff, energy = cols[:, -2], cols[:, -1]
         delta = jax.ops.segment_max(pen.max(1), row, num_segments=npair + 1,
                                     indices_are_sorted=True)[:npair]
         delta = jnp.maximum(delta, 0.0)

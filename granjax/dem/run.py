@@ -172,19 +172,10 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
 def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls,
                   n_blocks=None) -> bool:
     """Grow the narrow-phase node / block and wall-pair buffers that ``n_nodes`` / ``n_blocks``
-    / ``n_walls`` overflow."""
+    / ``n_walls`` overflow (`BroadPhase.grow`)."""
     _bound_compile_cache()  # checked every chunk: growths add programs for new shapes
-    grown = False
-    if n_blocks is not None and int(n_blocks) > contacts.block_capacity:
-        broad_phase.grow_blocks(int(n_blocks))
-        grown = True
-    if int(n_nodes) > contacts.node_capacity:
-        broad_phase.grow_nodes(int(n_nodes))
-        grown = True
-    if int(n_walls) > contacts.wall_capacity:
-        broad_phase.grow_walls(int(n_walls))
-        grown = True
-    return grown
+    return broad_phase.grow(int(n_nodes), None if n_blocks is None else int(n_blocks),
+                            int(n_walls))
 
 
 def check_overlaps(state: State, cf, templates, tol: float):

@@ -15,7 +15,7 @@ import pytest
 from granjax import dem
 from granjax.dem import contact, walls
 from granjax.shape import capsule, ellipse, ellipsoid, levelset, three_disk_clump
-from granjax.shape.templates import NODE_BLOCK, block_order, solid_cover, stack
+from granjax.shape.templates import NODE_BLOCK, block_order, stack
 
 R = 1e-3
 

@@ -58,7 +58,9 @@ def test_device_rebuild_equals_host_build_and_carries_history():
 
 def test_device_rebuild_refuses_when_a_buffer_must_grow():
     s, tmpl, p = _gas()
-    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    # A pair list sized for the gas (an automatic one has room for a dense packing).
+    needed = int(dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(s, p).n_pairs_needed)
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, capacity=needed + 2, verbose=False)
     c0 = bp.build(s, p)
     # Squeeze the grains together: more pairs than the list's capacity.
     s1 = s.replace(x=0.5 * s.x)
@@ -137,3 +139,47 @@ def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
     assert grown and grown[0][1] == 1 and grown[0][2] >= int(np.ceil(1.5 * needed)) + 16
     np.testing.assert_allclose(np.asarray(out_small[0].x), np.asarray(out_big[0].x),
                                rtol=0, atol=1e-15)
+
+
+def test_automatic_buffers_of_a_gas_have_room_for_its_packing():
+    # The 25 ellipses of the gas, then packed aligned on the 2a × 2b rectangular lattice
+    # (touching along both axes, φ = π/4): the automatic pair list sized from the gas
+    # holds every pair in reach of the packing, so a run that packs does not reallocate
+    # it (each reallocation recompiles the chunk). A user-given capacity is kept.
+    s, tmpl, p = _gas()
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    gas = bp.build(s, p)
+    g = np.arange(5)
+    packed = np.stack(np.meshgrid(2.8 * R * g, 1.4 * R * g), -1).reshape(-1, 2)
+    s_packed = s.replace(x=jnp.asarray(packed), orientation=jnp.zeros(25))
+    need = int(dem.BroadPhase(tmpl, skin=0.5 * R, capacity=1, verbose=False)
+               .build(s_packed, p).n_pairs_needed)
+    assert int(gas.n_pairs_needed) < need <= gas.capacity
+    assert gas.block_capacity >= contact.BLOCKS_PER_PAIR[2] * gas.capacity
+    room = int(gas.n_pairs_needed) + 3  # < the dense estimate: kept as given
+    assert dem.BroadPhase(tmpl, skin=0.5 * R, capacity=room, verbose=False).build(
+        s, p).capacity == room < gas.capacity
+
+
+def test_automatic_buffers_grow_together_and_by_the_measured_node_density():
+    s, tmpl, p = _gas()
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c = bp.build(s, p)
+    ncap, bcap, wcap = c.node_capacity, c.block_capacity, c.wall_capacity
+    # Nodes overflow at 2 nodes per block in reach: the node buffer becomes that density ×
+    # the block buffer; the wall buffer, filled over 3/4, grows in the same reallocation;
+    # the block buffer (half full) is kept.
+    assert not bp.grow(ncap, bcap // 2, wcap)  # nothing overflows: nothing grows
+    assert bp.grow(ncap + 1, bcap // 2, int(0.8 * wcap) + 1)
+    assert bp.block_capacity == bcap
+    assert bp.node_capacity == max(int(np.ceil(1.5 * (ncap + 1))) + 64,
+                                   int(np.ceil((ncap + 1) / (bcap // 2) * bcap)))
+    assert bp.wall_capacity == max(int(np.ceil(1.5 * (int(0.8 * wcap) + 1))) + 16, 2 * wcap)
+    assert [r[0] for r in bp.reallocations] == ["nodes", "walls"]
+    # User-given sizes grow only when they overflow, to 1.5 × the need.
+    user = dem.BroadPhase(tmpl, skin=0.5 * R, node_capacity=100, block_capacity=50,
+                          wall_capacity=40, verbose=False)
+    user.build(s, p)
+    assert user.grow(101, 49, 39)
+    assert (user.node_capacity, user.block_capacity, user.wall_capacity) == (
+        int(np.ceil(1.5 * 101)) + 64, 50, 40)
