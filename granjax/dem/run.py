@@ -169,8 +169,7 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
             warnings.warn(msg, RuntimeWarning)
 
 
-def _grow_buffers(broad_phase: BroadPhase, contacts: Contacts, n_nodes, n_walls,
-                  n_blocks=None) -> bool:
+def _grow_buffers(broad_phase: BroadPhase, n_nodes, n_walls, n_blocks=None) -> bool:
     """Grow the narrow-phase node / block and wall-pair buffers that ``n_nodes`` / ``n_blocks``
     / ``n_walls`` overflow (`BroadPhase.grow`)."""
     _bound_compile_cache()  # checked every chunk: growths add programs for new shapes
@@ -239,7 +238,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     contacts = broad_phase.build(state, params, old=contacts)
     while True:  # the first evaluation must fit the buffers too (forces, overlap check)
         s0, _, cf, (n_nodes, n_walls, n_blocks) = _evaluate_jit(state, contacts, templates, params)
-        if not _grow_buffers(broad_phase, contacts, n_nodes, n_walls, n_blocks):
+        if not _grow_buffers(broad_phase, n_nodes, n_walls, n_blocks):
             break
         contacts = broad_phase.build(state, params, old=contacts)
     state = s0
@@ -255,7 +254,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         n = min(chunk, limit - info.steps)
         s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
                                                     broad_phase.device_carry(), n=chunk)
-        if _grow_buffers(broad_phase, c1, c1.n_nodes_needed, c1.n_walls_needed,
+        if _grow_buffers(broad_phase, c1.n_nodes_needed, c1.n_walls_needed,
                          c1.n_blocks_needed):
             # redo the chunk from its start state with the larger buffers
             contacts = broad_phase.build(state, params, old=contacts)

@@ -173,3 +173,58 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
     loss = lambda f: lambda ph: jnp.sum(f(tm.replace(phi=ph))[1] ** 2) + jnp.sum(f(tm.replace(phi=ph))[0])
     da, db = jax.grad(loss(batched))(tm.phi), jax.grad(loss(per_point))(tm.phi)
     np.testing.assert_allclose(np.asarray(da), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_node_law_pair_sums_equal_a_per_node_reference(dim):
+    # The narrow phase reduces per-node columns in one segment sum per pair direction and
+    # derives τ_j and the contact point from them; here every node of both directions is
+    # summed directly: F_i = Σ f_i, τ_i = Σ (c − x_i) × f_i, τ_j = Σ (c − x_j) × (−f_i),
+    # point = Σ |f| c / Σ |f|, with c = node + ½ pen n (same law, independent algebra).
+    from granjax.dem.integrate import cross, rotation_matrix
+
+    if dim == 2:
+        tmpl = stack([ellipse(1.5 * R, 0.7 * R, n_nodes=120), disk(R, n_nodes=120)])
+        x = np.array([[0.0, 0.0], [2.2 * R, 0.4 * R]])
+        ori = [0.3, 1.1]
+    else:
+        tmpl = stack([ellipsoid(1.5 * R, R, 0.7 * R, n_nodes=402), sphere(R, n_nodes=402)])
+        x = np.array([[0.0, 0.0, 0.0], [1.6 * R, 0.3 * R, 0.2 * R]])  # < 0.7 R + R apart
+        q = np.array([[0.9, 0.2, -0.3, 0.1], [1.0, 0.0, 0.0, 0.0]])
+        ori = q / np.linalg.norm(q, axis=1, keepdims=True)
+    s = dem.init_state(x, tmpl, orientation=ori, template=[0, 1])
+    p = dem.make_params(dim, dt=1e-7, k_n=1e9, gravity=[0.0] * dim)
+    bp = dem.BroadPhase(tmpl, skin=R, verbose=False)
+    c = bp.build(s, p)
+    g = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
+    k = int(np.argmax(np.asarray(c.pairs)[:, 0] == 0))  # the slot of pair (0, 1)
+    assert tuple(np.asarray(c.pairs)[k]) == (0, 1)
+
+    rot = [np.asarray(rotation_matrix(jnp.asarray(o))) for o in s.orientation]
+    xs = np.asarray(s.x)
+    f_i, tau_i, tau_j, wsum, csum = np.zeros(dim), 0.0, 0.0, 0.0, np.zeros(dim)
+    for a, b, sign in ((0, 1, 1.0), (1, 0, -1.0)):  # query a in host b; force on grain 0
+        ta, tb = int(s.template[a]), int(s.template[b])
+        m = np.asarray(tmpl.node_mask[ta])
+        nodes = np.asarray(tmpl.nodes[ta])[m]
+        w = np.asarray(tmpl.node_weight[ta])[m]
+        world = xs[a] + nodes @ rot[a].T
+        y = (world - xs[b]) @ rot[b]
+        phi, grad = jax.vmap(lambda yy: contact.phi_value_and_grad(tmpl, tb, yy))(jnp.asarray(y))
+        pen = np.maximum(-np.asarray(phi), 0.0)
+        n = np.asarray(grad) @ rot[b].T
+        f = sign * (p.k_n * pen * 0.5 * w)[:, None] * n
+        cpt = world + 0.5 * pen[:, None] * n
+        f_i = f_i + f.sum(0)
+        tau_i = tau_i + np.asarray(cross(jnp.asarray(cpt - xs[0]), jnp.asarray(f))).sum(0)
+        tau_j = tau_j + np.asarray(cross(jnp.asarray(cpt - xs[1]), jnp.asarray(-f))).sum(0)
+        fa = np.linalg.norm(f, axis=1)
+        wsum, csum = wsum + fa.sum(), csum + (fa[:, None] * cpt).sum(0)
+    assert np.linalg.norm(f_i) > 0 and wsum > 0  # the grains overlap
+    # float64: sums of ~100 nodes in another order → round-off, 1e-12 of each quantity's scale
+    scale_f, scale_t = np.abs(f_i).max(), np.abs(f_i).max() * R
+    np.testing.assert_allclose(np.asarray(g.f_el)[k], f_i, rtol=0, atol=1e-12 * scale_f)
+    np.testing.assert_allclose(np.asarray(g.torque_i)[k], tau_i, rtol=0, atol=1e-12 * scale_t)
+    np.testing.assert_allclose(np.asarray(g.torque_j)[k], tau_j, rtol=0, atol=1e-12 * scale_t)
+    np.testing.assert_allclose(np.asarray(g.point)[k], csum / wsum, rtol=0, atol=1e-12 * R)
+    assert np.abs(tau_i).max() > 1e-3 * scale_t  # a non-round pair: the torques are not ~0
