@@ -12,10 +12,14 @@ were needed, and the driver reallocates and redoes the chunk.
 Narrow phase. For every candidate pair both directions are evaluated: each
 node of A is mapped into B's body frame and looked up in Φ_B, and vice versa.
 Nodes that cannot touch the partner (farther from its centroid than its
-bounding radius, + a softplus margin) are culled first by cheap arithmetic,
-and the survivors are compacted (``jnp.nonzero(size=node_capacity)``, order
-preserved) before the gather-heavy interpolation, which reads one 2^d (or 4^d
-for the C¹ interpolant) block of the flattened template grids per node.
+bounding radius or outside its cover spheres, + a softplus margin) are culled
+first by cheap arithmetic, and the survivors are compacted (`_compact_rows`,
+order preserved, into ``node_capacity`` slots) before the gather-heavy
+interpolation, which reads one 2^d (or 4^d for the C¹ interpolant) block of the
+template grids per node (one row of a `corner_table` when that is cheap).
+The survivors, culled with an extra margin, are kept as a `NodeList` and reused
+at later steps until some grain has moved or turned a body point by half that
+margin; the narrow phase rebuilds the list itself when it is stale.
 A node with Φ_B < 0 penetrates by pen = −Φ_B and pushes A along ∇Φ_B (the
 exact gradient of the interpolant, so the node law is conservative: force =
 −∂E/∂x with E = ½ k_n pen² w). Node law: each direction contributes ½ of the
@@ -63,7 +67,43 @@ from granjax.shape.templates import NODE_BLOCK
 # per pair slot there (3D: 5.5–7.2 per pair, 1.25 pairs per slot; 2D hexagonal disks: 3.1).
 DENSE_FILL = {2: 1.2, 3: 0.6}
 BLOCKS_PER_PAIR = {2: 4, 3: 6}
+NODE_SKIN_FRACTION = 0.25  # node-list margin / pair skin (see BroadPhase)
 SOFT_MARGIN = 40.0  # softplus(−40) ≈ 4e-18: culling beyond Φ > 40 ε drops nothing that matters
+
+
+@struct.dataclass
+class NodeList:
+    """The narrow phase's culled-in nodes, kept between steps (a node-level Verlet list).
+
+    Built by the two culling stages of `build_node_list` with the extra margin ``skin``
+    and reused while no grain has moved a body point by more than skin/2 since (centre
+    displacement + 2 sin(θ/2) × bounding radius for a rotation θ; `node_list_stale`):
+    a node that can touch its host now was then within the margin of the host's bounding
+    sphere and cover (triangle inequality on both grains' motion). The narrow phase
+    rebuilds it itself (a `lax.cond`) when it is stale, when ``valid`` is False (the
+    pair list was rebuilt) or when a grain's ``active`` flag changed.
+    """
+
+    slot: jnp.ndarray
+    """[C] int32 pair direction 2p + a of each listed node (a = 0: query i), sorted."""
+    node: jnp.ndarray
+    """[C] int32 index of the node in its query grain's template."""
+    good: jnp.ndarray
+    """[C] bool: a listed node (False: padding)."""
+    x_ref: jnp.ndarray
+    """[N, d] positions at the build, m."""
+    q_ref: jnp.ndarray
+    """[N] angles (2D) or [N, 4] quaternions (3D) at the build."""
+    active_ref: jnp.ndarray
+    """[N] bool active flags at the build."""
+    valid: jnp.ndarray
+    """[] bool: built for the current pair list."""
+    count: jnp.ndarray
+    """[] int32 nodes culled in at the build (> C: overflow, the list holds the first C)."""
+    n_blocks: jnp.ndarray
+    """[] int32 node blocks culled in at the build (> block_capacity: overflow)."""
+    skin: jnp.ndarray
+    """[] extra culling margin, m."""
 
 
 @struct.dataclass
@@ -94,6 +134,8 @@ class Contacts:
     n_blocks_needed: Any = None
     """[] int32 largest number of culled-in node blocks seen since the build (>
     block_capacity: overflow); None counts as 0."""
+    nodes: Any = None
+    """`NodeList` of the narrow phase (None: culled afresh at every evaluation)."""
     node_capacity: int = struct.field(pytree_node=False, default=1024)
     """size of the compacted node buffer of the narrow phase."""
     block_capacity: int = struct.field(pytree_node=False, default=256)
@@ -128,6 +170,7 @@ class PairGeometry:
     n_nodes: jnp.ndarray   # [] culled-in nodes (grain–grain only)
     shift: Any = None      # [P, d] image shift s: j acts from x_j + s (grain–grain; None: walls)
     n_blocks: Any = None   # [] culled-in node blocks (grain–grain only)
+    nodes: Any = None      # the `NodeList` used (rebuilt if it was stale; grain–grain only)
 
 
 # ------------------------------------------------------------------------------ lookup
@@ -179,15 +222,42 @@ def phi_value_and_grad(templates, t, y, smooth: bool = False):
     return jax.value_and_grad(lambda p: phi_value(templates, t, p, smooth))(y)
 
 
-def phi_lookup_linear(templates, t, y):
+def corner_table(templates):
+    """[T·G, 2^d]: for every grid point (flattened over the templates' common grid shape G)
+    the level-set values at the 2^d corners of the cell it is the lower corner of, in
+    ``np.ndindex(2, ..., 2)`` order (the last plane per axis repeats its edge; a lookup never
+    reads it, as its cell index is clipped to n − 2). A differentiable function of
+    ``templates.phi``, so gradients with respect to the level-set values flow through it."""
+    phi = templates.phi
+    d = phi.ndim - 1
+    g = phi.shape[1:]
+    padded = jnp.pad(phi, ((0, 0),) + ((0, 1),) * d, mode="edge")
+    cols = []
+    for off in np.ndindex(*(2,) * d):
+        sl = (slice(None),) + tuple(slice(o, o + g[k]) for k, o in enumerate(off))
+        cols.append(padded[sl].reshape(-1))
+    return jnp.stack(cols, -1)
+
+
+def use_corner_table(templates, n_points: int) -> bool:
+    """Whether the narrow phase builds a `corner_table` for ``n_points`` lookups: when the
+    table (T·G rows, rebuilt at each evaluation) is not much larger than the lookups it
+    serves. One row gather per point is ~2.5× faster on the CPU than 2^d scalar gathers
+    (3D, 35k points: 1.3 against 3.8 ms with a 19 × 19 × 35 grid)."""
+    return int(np.prod(templates.phi.shape)) <= 4 * n_points
+
+
+def phi_lookup_linear(templates, t, y, table=None):
     """(Φ [S], ∇Φ [S, d]) of the (bi/tri)linear interpolant at body-frame points y [S, d] of
     templates t [S] (int array, or None for template 0): the narrow phase's batched lookup.
 
     Same values and gradients as ``vmap(phi_value_and_grad)`` (tested), computed in
-    structure-of-arrays form: one gather per grid corner from the flattened grids and the
-    interpolation and its analytic gradient as elementwise arithmetic on [S] vectors (XLA
-    on the CPU vectorises those, not the reductions over tiny trailing axes that the
-    per-point form lowers to). Outside the valid grid Φ continues as Φ(x_c) + |y − x_c|.
+    structure-of-arrays form: the grid corners gathered from the flattened grids (one
+    gather per corner, or with ``table`` = `corner_table` one row of 2^d values per point)
+    and the interpolation and its analytic gradient as elementwise arithmetic on [S]
+    vectors (XLA on the CPU vectorises those, not the reductions over tiny trailing axes
+    that the per-point form lowers to). Outside the valid grid Φ continues as
+    Φ(x_c) + |y − x_c|.
     """
     s_count, d = y.shape
     phi = templates.phi
@@ -209,8 +279,12 @@ def phi_lookup_linear(templates, t, y):
     f = [uc[k] - i0[k] for k in range(d)]
     stride = [int(np.prod(g[k + 1:])) for k in range(d)]
     idx = base + sum(i0[k] * stride[k] for k in range(d))
-    corner = {off: flat[idx + sum(o * stride[k] for k, o in enumerate(off))]
-              for off in np.ndindex(*(2,) * d)}
+    if table is None:
+        corner = {off: flat[idx + sum(o * stride[k] for k, o in enumerate(off))]
+                  for off in np.ndindex(*(2,) * d)}
+    else:  # one row of 2^d corners per point (idx is in range: the cells are clipped)
+        rows = table.at[idx].get(mode="promise_in_bounds")
+        corner = {off: rows[:, a] for a, off in enumerate(np.ndindex(*(2,) * d))}
     # interpolate axis by axis from the last; carry ∂/∂f of the axes already eliminated
     vals = {off: (corner[off], [None] * d) for off in corner}
     for k in reversed(range(d)):
@@ -344,11 +418,20 @@ class BroadPhase:
 
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
                  node_capacity: int | None = None, wall_capacity: int | None = None,
-                 block_capacity: int | None = None, domain=None, verbose: bool = True):
+                 block_capacity: int | None = None, domain=None, verbose: bool = True,
+                 node_skin: float | None = None):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
+        if node_skin is not None and not node_skin >= 0:
+            raise ValueError(f"node_skin must be >= 0, got {node_skin}")
         self.templates = templates
         self.skin = float(skin)
+        # the node list's extra culling margin (`NodeList`): a quarter of the pair skin,
+        # at most 5 % of the smallest bounding radius (a larger skin, chosen to keep a pair
+        # list for long, would only fill the node list with nodes far from contact)
+        r_min = float(np.min(np.asarray(templates.radius)))
+        self.node_skin = (NODE_SKIN_FRACTION * min(self.skin, 0.2 * r_min) if node_skin is None
+                          else float(node_skin))
         self.capacity = capacity
         self.node_capacity = node_capacity
         self.block_capacity = block_capacity
@@ -373,6 +456,8 @@ class BroadPhase:
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity", "period"))
         self._count_nodes = jax.jit(count_culled, static_argnames=("smooth_margin", "period"))
         self._count_walls = jax.jit(count_wall_candidates)
+        self._node_list = jax.jit(fresh_node_list,
+                                  static_argnames=("block_capacity", "node_capacity"))
 
     def _set_period(self, params, dim: int):
         """Adopt ``params.period`` / ``origin`` (validated against the cutoff); a change reallocates."""
@@ -509,8 +594,8 @@ class BroadPhase:
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
         if self.node_capacity is None or self.block_capacity is None:
-            n_blk, cnt = (int(v) for v in self._count_nodes(state, pairs, self.templates,
-                                                            smooth_margin=margin, period=period))
+            n_blk, cnt = (int(v) for v in self._count_nodes(
+                state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period))
             if self.block_capacity is None:
                 self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
                                           BLOCKS_PER_PAIR[d] * cap)
@@ -526,13 +611,17 @@ class BroadPhase:
             # with room to grow
             cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
             self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
+        shift = None if period is None else pair_shift(state.x, pairs, period)
+        nodes = self._node_list(state, pairs, self.templates, margin, shift, self.node_skin,
+                                block_capacity=int(self.block_capacity),
+                                node_capacity=int(self.node_capacity))
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),
-                        n_nodes_needed=jnp.zeros((), jnp.int32), stale=jnp.zeros((), bool),
+                        n_nodes_needed=nodes.count, stale=jnp.zeros((), bool),
                         n_walls_needed=jnp.zeros((), jnp.int32),
                         bond=None if old is None else old.bond,
-                        n_blocks_needed=jnp.zeros((), jnp.int32),
+                        n_blocks_needed=nodes.n_blocks, nodes=nodes,
                         node_capacity=int(self.node_capacity),
                         block_capacity=int(self.block_capacity),
                         wall_capacity=int(min(self.wall_capacity, max(n_wall_slots, 1))))
@@ -669,6 +758,8 @@ def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius, period=None)
     ft = carry_history(pairs, contacts.pairs, contacts.ft, n)
     new = contacts.replace(pairs=pairs, ft=ft, x_ref=x, n_pairs_needed=needed.astype(jnp.int32),
                            stale=jnp.zeros((), bool))
+    if contacts.nodes is not None:  # the node list indexes the old pairs: the next step rebuilds it
+        new = new.replace(nodes=contacts.nodes.replace(valid=jnp.zeros((), bool)))
     pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(ok, u, v), a, b)
     return pick(new, contacts), pick(nb, nbrs), ok
 
@@ -787,6 +878,89 @@ def count_culled(state, pairs, templates, smooth_margin: float = 0.0, period=Non
     return jnp.sum(bmask).astype(jnp.int32), jnp.sum(nm).astype(jnp.int32)
 
 
+def _compact_rows(flags, size: int):
+    """Row-major positions of the True entries of ``flags`` [R, B] in ``size`` slots:
+    (row [size], column [size], good [size]) — the order of ``jnp.nonzero`` on the flattened
+    flags, found in two levels: a slot's row from the rows' running counts (its rows'
+    starts scattered, then a running max), its column from the row's own running count.
+    Only R entries are scattered instead of R·B (measured on the CPU: 0.53 against 0.74 ms
+    for 47.6k block flags into 6.7k slots, 1.0 against 1.5 ms for 107k node flags into
+    25k slots)."""
+    r, b = flags.shape
+    cnt = jnp.sum(flags, 1, dtype=jnp.int32)
+    incl = jnp.cumsum(cnt)
+    start = incl - cnt
+    tgt = jnp.where(cnt > 0, start, size)  # empty rows (and rows past the buffer) drop out
+    owner = jnp.zeros(size, jnp.int32).at[tgt].set(jnp.arange(r, dtype=jnp.int32), mode="drop",
+                                                   unique_indices=True)
+    owner = jax.lax.cummax(owner)
+    s = jnp.arange(size, dtype=jnp.int32)
+    good = s < incl[-1]
+    rank = s - start[owner]
+    pre = jnp.cumsum(flags.astype(jnp.int32), 1)[owner]  # [size, B]
+    col = jnp.sum(pre <= rank[:, None], 1, dtype=jnp.int32)
+    return owner, jnp.minimum(col, b - 1), good
+
+
+def build_node_list(state, pairs, templates, margin, shift, block_capacity: int,
+                    node_capacity: int):
+    """The narrow phase's culling: (slot, node, good, n_blocks, count) of the nodes that may
+    touch their host within ``margin`` (see `narrow_phase`); ``shift`` [P, d] or None."""
+    frames = _frames(state)
+    bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(state, pairs, templates, frames,
+                                                              margin, shift)
+    nb, mb, _, _ = _node_blocks(templates)
+    p, _, kb = bmask.shape
+    bsz = nb.shape[2]
+    m = templates.max_nodes
+    d = state.dim
+    # stage 1: compact the blocks that can reach their host
+    n_blocks = jnp.sum(bmask).astype(jnp.int32)
+    brow, bk, bgood = _compact_rows(bmask.reshape(p * 2, kb), block_capacity)
+    tq_b = tq.reshape(-1)[brow]
+    cov_b = None if cover is None else (cover[0].reshape((p * 2,) + cover[0].shape[2:])[brow],
+                                        cover[1].reshape(p * 2, -1)[brow])
+    nmask = _node_test(nb[tq_b, bk], mb[tq_b, bk] & bgood[:, None], dvec.reshape(-1, d)[brow],
+                       reach.reshape(-1)[brow], cov_b)  # [bcap, B]
+    # stage 2: compact the nodes that can touch
+    count = jnp.sum(nmask).astype(jnp.int32)
+    bslot, col, good = _compact_rows(nmask, node_capacity)
+    slot = brow[bslot]  # index into [P * 2]
+    node = jnp.minimum(bk[bslot] * bsz + col, m - 1)
+    return slot, node, good, n_blocks, count
+
+
+def _rotation_chord(q, q_ref):
+    """2 sin(θ/2) of the rotation θ from q_ref to q (2D angles or 3D unit quaternions): the
+    largest displacement of a body point at unit distance from the centre."""
+    if q.ndim == 1:
+        return 2.0 * jnp.abs(jnp.sin(0.5 * (q - q_ref)))
+    c = jnp.abs(jnp.sum(q * q_ref, -1))
+    return 2.0 * jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0))
+
+
+def node_list_stale(state, nodes: NodeList, templates):
+    """[] bool: ``nodes`` cannot be trusted at ``state`` (see `NodeList`)."""
+    x = jax.lax.stop_gradient(state.x)
+    q = jax.lax.stop_gradient(state.orientation)
+    r = templates.radius[state.template]
+    moved = (jnp.sqrt(_sq_dist(x, nodes.x_ref))
+             + _rotation_chord(q, nodes.q_ref) * r)
+    moved = jnp.max(jnp.where(state.active, moved, 0.0))
+    return ~nodes.valid | jnp.any(state.active != nodes.active_ref) | (moved > 0.5 * nodes.skin)
+
+
+def fresh_node_list(state, pairs, templates, margin, shift, skin, block_capacity: int,
+                    node_capacity: int) -> NodeList:
+    """A `NodeList` built at ``state`` with culling margin ``margin`` + ``skin``."""
+    skin = jnp.asarray(skin, state.x.dtype)
+    slot, node, good, n_blocks, count = build_node_list(
+        state, pairs, templates, margin + skin, shift, block_capacity, node_capacity)
+    return NodeList(slot=slot, node=node, good=good, x_ref=jax.lax.stop_gradient(state.x),
+                    q_ref=jax.lax.stop_gradient(state.orientation), active_ref=state.active,
+                    valid=jnp.ones((), bool), count=count, n_blocks=n_blocks, skin=skin)
+
+
 def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2).
 
@@ -801,55 +975,55 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     its cover spheres) and compacted into ``node_capacity`` slots. A node that passes the
     node test is in a block that passes the block test (triangle inequality), so the
     survivors — and their order — are exactly those of a node-by-node test.
+
+    The survivors are kept in ``contacts.nodes`` (a `NodeList` culled with an extra
+    margin, its skin) and reused while no grain has moved far; the culling runs only
+    when the list is stale (`node_list_stale`), and the list used is returned in
+    ``nodes``. With ``contacts.nodes`` None the culling runs at every evaluation.
+    Listed nodes beyond the contact margin add exact zeros, so the forces do not
+    depend on the list's skin.
     """
     frames = _frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
     periodic = params.period is not None
     shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
-    bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(
-        state, contacts.pairs, templates, frames, margin, shift if periodic else None)
-    nb, mb, _, _ = _node_blocks(templates)
-    p, _, kb = bmask.shape
-    bsz = nb.shape[2]
+    pshift = shift if periodic else None
+    p = contacts.pairs.shape[0]
     m = templates.max_nodes
     d = state.dim
-    # stage 1: compact the blocks that can reach their host
-    bflat = bmask.reshape(-1)
-    n_blocks = jnp.sum(bflat).astype(jnp.int32)
-    bcap = contacts.block_capacity
-    bsel = jnp.nonzero(bflat, size=bcap, fill_value=bflat.shape[0])[0]
-    bgood = bsel < bflat.shape[0]
-    bselc = jnp.minimum(bsel, bflat.shape[0] - 1)
-    brow = bselc // kb  # pair-direction index in [P * 2]
-    bk = bselc % kb
-    tq_b = tq.reshape(-1)[brow]
-    cov_b = None if cover is None else (cover[0].reshape((p * 2,) + cover[0].shape[2:])[brow],
-                                        cover[1].reshape(p * 2, -1)[brow])
-    nmask = _node_test(nb[tq_b, bk], mb[tq_b, bk] & bgood[:, None], dvec.reshape(-1, d)[brow],
-                       reach.reshape(-1)[brow], cov_b)  # [bcap, B]
-    # stage 2: compact the nodes that can touch
-    mflat = nmask.reshape(-1)
-    count = jnp.sum(mflat).astype(jnp.int32)
     cap = contacts.node_capacity
-    total = bcap * bsz
-    sel = jnp.nonzero(mflat, size=cap, fill_value=total)[0]
-    good = sel < total
-    selc = jnp.minimum(sel, total - 1)
-    bslot = selc // bsz
-    slot = brow[bslot]  # index into [P * 2]
+    nl = contacts.nodes
+    if nl is None or nl.slot.shape[0] != cap:  # no list (or one of another size): cull now
+        skin = 0.0 if nl is None else nl.skin
+        nl = fresh_node_list(state, contacts.pairs, templates, margin, pshift, skin,
+                             contacts.block_capacity, cap)
+    else:
+        nl = jax.lax.cond(
+            node_list_stale(state, nl, templates),
+            lambda old: fresh_node_list(state, contacts.pairs, templates, margin, pshift,
+                                        old.skin, contacts.block_capacity, cap),
+            lambda old: old, nl)
+    slot, node, good = nl.slot, nl.node, nl.good
+    n_blocks, count = nl.n_blocks, nl.count
     pair = slot // 2
     direction = slot % 2
-    node = jnp.minimum(bk[bslot] * bsz + selc % bsz, m - 1)
+    n = state.n_grains
+    pi = jnp.minimum(contacts.pairs[:, 0], n - 1)
+    pj = jnp.minimum(contacts.pairs[:, 1], n - 1)
+    qh = jnp.stack([pi, pj], 1).reshape(-1)  # query grain of each pair direction
+    hq = jnp.stack([pj, pi], 1).reshape(-1)  # host grain
+    tq = state.template[qh]
+    th = state.template[hq]
     weight = templates.node_weight
     if templates.n_templates == 1:
         p_s = templates.nodes[0][node]
         w_s = weight[0][node]
     else:
-        tq_s = tq.reshape(-1)[slot]
+        tq_s = tq[slot]
         p_s = templates.nodes[tq_s, node]
         w_s = weight[tq_s, node]
-    host = hgr.reshape(-1)[slot]
-    query = q.reshape(-1)[slot]
+    host = hq[slot]
+    query = qh[slot]
     x_q, x_h = state.x[query], state.x[host]
     if periodic:  # grain j sits at x_j + s: it is the query of direction 1, the host of 0
         s_p = shift[pair]
@@ -859,13 +1033,17 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     r_s = _rotate(frames[query], p_s)  # the node about its grain's centre, world frame
     x_s = x_q + r_s
     y_s = _rotate(f_h, x_s - x_h, transpose=True)
+    # Materialise the host-frame points: otherwise XLA fuses the gathers and transforms
+    # that make them into each of the 2^d corner gathers of the lookup and repeats them.
+    y_s = jax.lax.optimization_barrier(y_s)
     if not params.smooth:
+        table = corner_table(templates) if use_corner_table(templates, cap) else None
         phi_s, g_s = phi_lookup_linear(templates, None if templates.n_templates == 1
-                                       else th.reshape(-1)[slot], y_s)
+                                       else th[slot], y_s, table)
     elif templates.n_templates == 1:
         phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
     else:
-        th_s = th.reshape(-1)[slot]
+        th_s = th[slot]
         phi_s, g_s = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, params.smooth)
                               )(th_s, y_s)
     # Materialise the lookups: without the barrier XLA fuses the corner gathers into every
@@ -927,14 +1105,14 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         delta = jnp.where(has, dmax, 0.0)
         f_i = (sign[fc] * params.k_n * delta[:, None]) * nhat
         f_el = jnp.where(has[:, None], f_i, 0.0)
-        point = x_s[fc] + 0.5 * delta[:, None] * nhat
+        point = jnp.where(has[:, None], x_s[fc] + 0.5 * delta[:, None] * nhat, 0.0)
         ti = cross(point - xi, f_el)
         tj = cross(point - xj, -f_el)
         k_eff = jnp.where(has, params.k_n, 0.0)
         energy = 0.5 * params.k_n * delta * delta
     return PairGeometry(f_el=f_el, k_eff=k_eff, delta=delta, point=point, torque_i=ti,
                         torque_j=tj, energy=energy, n_nodes=count, shift=shift,
-                        n_blocks=n_blocks)
+                        n_blocks=n_blocks, nodes=nl)
 
 
 def _wall_reach(state, templates, walls, margin):

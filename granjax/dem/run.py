@@ -36,7 +36,6 @@ from granjax.dem.state import Params, State, kinetic_energy
 from granjax.dem.step import _forces, critical_dt, refresh_forces, step
 
 TRACE_COUNT = {"chunk": 0}
-STALE_FRACTION = 0.45  # rebuild once a grain moved 0.45·skin (< skin/2: margin for the last step)
 
 
 @dataclass
@@ -104,7 +103,7 @@ def _evaluate(state: State, contacts: Contacts, templates, params: Params):
     state = refresh_forces(state, contacts, templates, params)
     p0 = params.replace(global_damping=jnp.zeros_like(params.global_damping),
                         local_damping=jnp.zeros_like(params.local_damping))
-    force, _, _, _, needed, cf = _forces(state, contacts, templates, p0, increment=False)
+    force, _, _, _, needed, _, cf = _forces(state, contacts, templates, p0, increment=False)
     mobile = state.active & ~state.fixed
     net = jnp.sqrt(jnp.sum(force**2, -1))
     mean_net = jnp.sum(jnp.where(mobile, net, 0.0)) / jnp.maximum(jnp.sum(mobile), 1)

@@ -81,7 +81,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         zd = jnp.zeros((npair, d), state.x.dtype)
         g = PairGeometry(f_el=zd, k_eff=z, delta=z, point=zd, torque_i=zt, torque_j=zt,
                          energy=z, n_nodes=jnp.zeros((), jnp.int32), shift=zd,
-                         n_blocks=jnp.zeros((), jnp.int32))
+                         n_blocks=jnp.zeros((), jnp.int32), nodes=contacts.nodes)
     # periodic axes: j acts from its image nearest i (the narrow phase's per-pair shift)
     xj = state.x[jc] if params.period is None else state.x[jc] + g.shift
     vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
@@ -143,7 +143,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
         elastic_energy=g.energy.sum() + e_wall, shift=g.shift)
-    return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks), out
+    return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks), g.nodes, out
 
 
 def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
@@ -178,8 +178,8 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    force, torque, ft, wft, (n_nodes, n_walls, n_blocks), _ = _forces(mid, contacts, templates,
-                                                                       params, True)
+    force, torque, ft, wft, (n_nodes, n_walls, n_blocks), nodes, _ = _forces(
+        mid, contacts, templates, params, True)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
     w1 = jnp.where(mob_w, w1, 0.0)
@@ -187,7 +187,7 @@ def step(state: State, contacts: Contacts, templates, params: Params):
     # displacement since the build is the true one even for a grain that crossed the cell.
     moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
     contacts = contacts.replace(
-        ft=ft, wall_ft=wft, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
+        ft=ft, wall_ft=wft, nodes=nodes, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
         n_walls_needed=jnp.maximum(contacts.n_walls_needed, n_walls),
         n_blocks_needed=(n_blocks if contacts.n_blocks_needed is None
                          else jnp.maximum(contacts.n_blocks_needed, n_blocks)),

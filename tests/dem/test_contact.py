@@ -173,6 +173,14 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
     loss = lambda f: lambda ph: jnp.sum(f(tm.replace(phi=ph))[1] ** 2) + jnp.sum(f(tm.replace(phi=ph))[0])
     da, db = jax.grad(loss(batched))(tm.phi), jax.grad(loss(per_point))(tm.phi)
     np.testing.assert_allclose(np.asarray(da), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
+    # the same with the corner table (one row of 2^d corners per point), gradients included
+    tabled = lambda tmpl: contact.phi_lookup_linear(tmpl, t if nt > 1 else None, y,
+                                                    contact.corner_table(tmpl))
+    vc, gc = tabled(tm)
+    np.testing.assert_allclose(np.asarray(vc), np.asarray(vb), rtol=0, atol=1e-12 * r)
+    np.testing.assert_allclose(np.asarray(gc), np.asarray(gb), rtol=0, atol=1e-12)
+    dc = jax.grad(loss(tabled))(tm.phi)
+    np.testing.assert_allclose(np.asarray(dc), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
 
 
 @pytest.mark.parametrize("dim", [2, 3])
