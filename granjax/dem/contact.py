@@ -247,7 +247,7 @@ def use_corner_table(templates, n_points: int) -> bool:
     return int(np.prod(templates.phi.shape)) <= 4 * n_points
 
 
-def phi_lookup_linear(templates, t, y, table=None):
+def phi_lookup_linear(templates, t, y, table=None, columns: bool = False):
     """(Φ [S], ∇Φ [S, d]) of the (bi/tri)linear interpolant at body-frame points y [S, d] of
     templates t [S] (int array, or None for template 0): the narrow phase's batched lookup.
 
@@ -257,7 +257,8 @@ def phi_lookup_linear(templates, t, y, table=None):
     and the interpolation and its analytic gradient as elementwise arithmetic on [S]
     vectors (XLA on the CPU vectorises those, not the reductions over tiny trailing axes
     that the per-point form lowers to). Outside the valid grid Φ continues as
-    Φ(x_c) + |y − x_c|.
+    Φ(x_c) + |y − x_c|. ``columns``: ∇Φ as a tuple of d [S] columns instead of [S, d]
+    (the narrow phase's form: no interleaved copy).
     """
     s_count, d = y.shape
     phi = templates.phi
@@ -304,7 +305,7 @@ def phi_lookup_linear(templates, t, y, table=None):
     dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     inv = jnp.where(ok, 1.0 / jnp.where(ok, dist, 1.0), 0.0)
     grad = [jnp.where(e[k] == 0, gf[k] / h, 0.0) + e[k] * inv for k in range(d)]
-    return value + h * dist, jnp.stack(grad, -1)
+    return value + h * dist, (tuple(grad) if columns else jnp.stack(grad, -1))
 
 
 # ------------------------------------------------------------------------------ frames
@@ -1039,7 +1040,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     if not params.smooth:
         table = corner_table(templates) if use_corner_table(templates, cap) else None
         phi_s, g_s = phi_lookup_linear(templates, None if templates.n_templates == 1
-                                       else th[slot], y_s, table)
+                                       else th[slot], y_s, table,
+                                       columns=params.law == "point")
     elif templates.n_templates == 1:
         phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
     else:
@@ -1047,9 +1049,16 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         phi_s, g_s = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, params.smooth)
                               )(th_s, y_s)
     # Materialise the lookups: without the barrier XLA fuses the corner gathers into every
-    # consumer of Φ and the normal (the node law has several) and repeats them there.
+    # consumer of Φ and the normal (the node law has several) and repeats them there. The
+    # point law keeps the gradient as d columns (materialising [S, d] interleaves: 0.5–0.8
+    # ms for 35k 3D nodes on the CPU; its one consumer gathers a row per pair); the node
+    # law was measured slower that way (its many consumers of the normal), so it keeps
+    # [S, d].
     phi_s, g_s = jax.lax.optimization_barrier((phi_s, g_s))
-    n_s = _rotate(f_h, g_s)  # world ∇Φ_host, outward of the host
+    if isinstance(g_s, tuple):
+        n_s = jnp.stack([sum(f_h[:, a, b] * g_s[b] for b in range(d)) for a in range(d)], -1)
+    else:
+        n_s = _rotate(f_h, g_s)  # world ∇Φ_host, outward of the host
     pen = jnp.where(good, laws.penetration(phi_s, params.smooth_eps), 0.0)
     sign = jnp.where(direction == 0, 1.0, -1.0)[:, None]
     xi = state.x[contacts.pairs[:, 0].clip(0, state.n_grains - 1)]
