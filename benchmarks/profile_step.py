@@ -1,0 +1,75 @@
+"""Where one LS-DEM step spends its time: per-fusion CPU time from a `jax.profiler` trace.
+
+Traces ``--calls`` calls of the jit-compiled `granjax.dem.step` on one of YADE's exported
+rest states (../shared/peers/yade, as `bench_yade.py`), reads the trace back with
+`jax.profiler.ProfileData` and prints the events (XLA fusions, scatters, thunks) with the
+largest total duration per call. Each XLA worker thread has its own line, so a fusion split
+over both cores is listed once per thread. The output is a guide to where the time goes. It
+is not a benchmark: tracing adds overhead, and the step times are in `bench_yade.py`.
+
+    python benchmarks/profile_step.py --shape ellipsoid --law point
+    python benchmarks/profile_step.py --shape sphere --law node --top 40 --hlo step.hlo
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import os
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shape", default="ellipsoid", choices=("sphere", "ellipsoid"))
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--law", default="point", choices=("point", "node"))
+    ap.add_argument("--calls", type=int, default=20)
+    ap.add_argument("--top", type=int, default=30)
+    ap.add_argument("--hlo", help="also write the compiled HLO text here (fusion bodies)")
+    a = ap.parse_args()
+
+    import jax
+    from jax.profiler import ProfileData
+
+    import bench_yade
+    import yade_scenario as ys
+    from granjax import dem
+
+    sc = ys.load(bench_yade.state_file(a.shape, a.n))
+    tm, pr = ys.template(sc), ys.params(sc, a.law)
+    x, q, v, w = ys.exported_state(sc, "rest")
+    st = dem.init_state(x, tm, orientation=q, v=v, w=w)
+    st, contacts, _ = dem.run(st, tm, pr, n_steps=0, until_rest=False, check_dt=False,
+                              verbose=False)
+    fn = jax.jit(lambda s, c: dem.step(s, c, tm, pr))
+    jax.block_until_ready(fn(st, contacts))
+    if a.hlo:
+        with open(a.hlo, "w") as f:
+            f.write(fn.lower(st, contacts).compile().as_text())
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        for _ in range(a.calls):
+            jax.block_until_ready(fn(st, contacts))
+        jax.profiler.stop_trace()
+        trace = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)[0]
+        data = ProfileData.from_file(trace)
+    total, count = collections.Counter(), collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            for ev in line.events:
+                total[(line.name, ev.name)] += ev.duration_ns
+                count[(line.name, ev.name)] += 1
+    print(f"{a.shape} N={a.n} {a.law} law: per call, largest events first "
+          f"(node buffer {contacts.node_capacity}, nodes listed {int(contacts.nodes.count)})")
+    for (line, name), ns in total.most_common(a.top):
+        print(f"{ns / a.calls / 1e3:9.1f} us  x{count[(line, name)] / a.calls:<5.1f} "
+              f"{line[:24]:24s} {name[:90]}")
+
+
+if __name__ == "__main__":
+    main()
