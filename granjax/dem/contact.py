@@ -990,7 +990,6 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
     pshift = shift if periodic else None
     p = contacts.pairs.shape[0]
-    m = templates.max_nodes
     d = state.dim
     cap = contacts.node_capacity
     nl = contacts.nodes
