@@ -38,7 +38,8 @@ def test_compact_rows_equals_nonzero(density, size, rng):
 
 def test_rotation_chord_is_the_largest_body_point_displacement(rng):
     # |(R1 − R0) v| ≤ chord·|v| with equality for the worst v: the largest singular value of
-    # R1 − R0 (3D quaternions, 2D angles).
+    # R1 − R0 (3D quaternions, 2D angles). rtol 1e-10: float64 SVD against the closed form
+    # (both ~1e-15 relative; the margin covers the square root near θ = 0).
     q0 = rng.standard_normal((20, 4))
     q1 = q0 + 0.3 * rng.standard_normal((20, 4))
     q0 /= np.linalg.norm(q0, axis=1, keepdims=True)
