@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import re
 import glob
 import os
 import sys
@@ -31,6 +32,9 @@ def main():
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--hlo", help="also write the compiled HLO text here (fusion bodies)")
+    ap.add_argument("--by-rows", action="store_true",
+                    help="also total the XLA events by the leading dimension of their output "
+                         "(node buffer, wall candidates, pairs, grains)")
     a = ap.parse_args()
 
     import jax
@@ -48,9 +52,10 @@ def main():
                               verbose=False)
     fn = jax.jit(lambda s, c: dem.step(s, c, tm, pr))
     jax.block_until_ready(fn(st, contacts))
+    hlo = fn.lower(st, contacts).compile().as_text()
     if a.hlo:
         with open(a.hlo, "w") as f:
-            f.write(fn.lower(st, contacts).compile().as_text())
+            f.write(hlo)
     with tempfile.TemporaryDirectory() as d:
         jax.profiler.start_trace(d)
         for _ in range(a.calls):
@@ -69,6 +74,17 @@ def main():
     for (line, name), ns in total.most_common(a.top):
         print(f"{ns / a.calls / 1e3:9.1f} us  x{count[(line, name)] / a.calls:<5.1f} "
               f"{line[:24]:24s} {name[:90]}")
+    if a.by_rows:
+        # output shape of every named instruction: "%name = f32[35113,3]{1,0} fusion(..."
+        rows = {m.group(1): m.group(2).split(",")[0] or "scalar"
+                for m in re.finditer(r"%([\w.-]+) = \(?[a-z]+\d*\[([\d,]*)\]", hlo)}
+        by = collections.Counter()
+        for (line, name), ns in total.items():
+            if line.startswith("tf_XLAEigen") and name in rows:
+                by[rows[name]] += ns
+        print("XLA events by leading output dimension (all worker threads, per call):")
+        for r, ns in by.most_common(12):
+            print(f"{ns / a.calls / 1e3:9.1f} us  rows {r}")
 
 
 if __name__ == "__main__":

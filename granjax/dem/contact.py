@@ -962,6 +962,18 @@ def fresh_node_list(state, pairs, templates, margin, shift, skin, block_capacity
                     valid=jnp.ones((), bool), count=count, n_blocks=n_blocks, skin=skin)
 
 
+def _evaluate_once(pred, fn, *args):
+    """fn(*args), evaluated into buffers once: a `lax.cond` on ``pred`` (true at run time;
+    the other branch gives zeros). XLA on the CPU removes `optimization_barrier` before
+    fusion and fuses cheap elementwise producers into each of their consumers, recomputing
+    them there; a conditional's branches are not fused into its users. Under `vmap` with a
+    batched ``pred`` the conditional becomes a select and this guarantee is lost (the
+    values are the same)."""
+    shapes = jax.eval_shape(fn, *args)
+    return jax.lax.cond(pred, fn, lambda *a: jax.tree.map(
+        lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes), *args)
+
+
 def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2).
 
@@ -1024,42 +1036,48 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         w_s = weight[tq_s, node]
     host = hq[slot]
     query = qh[slot]
-    x_q, x_h = state.x[query], state.x[host]
-    if periodic:  # grain j sits at x_j + s: it is the query of direction 1, the host of 0
-        s_p = shift[pair]
-        x_q = x_q + jnp.where((direction == 1)[:, None], s_p, 0.0)
-        x_h = x_h + jnp.where((direction == 0)[:, None], s_p, 0.0)
-    f_h = frames[host]
+    once = count >= 0  # true at run time: the predicate of `_evaluate_once`
+
+    def query_centre(rows):  # x of the query grain of node rows (j at its image x_j + s)
+        xq = state.x[query[rows]]
+        if periodic:
+            xq = xq + jnp.where((direction[rows] == 1)[:, None], shift[pair[rows]], 0.0)
+        return xq
+
+    def lookup(y):  # (Φ_host, host-frame ∇Φ_host as d columns [S]) at host-frame points y
+        if not params.smooth:
+            table = corner_table(templates) if use_corner_table(templates, cap) else None
+            return phi_lookup_linear(templates, None if templates.n_templates == 1
+                                     else th[slot], y, table, columns=True)
+        if templates.n_templates == 1:
+            ph, gs = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, True))(y)
+        else:
+            ph, gs = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, True)
+                              )(th[slot], y)
+        return ph, tuple(gs[:, b] for b in range(d))
+
+    def to_world(g, rows=slice(None)):  # host-frame columns at node rows → world [R, d]
+        f_h = frames[host[rows]]
+        return [sum(f_h[:, a, b] * g[b] for b in range(d)) for a in range(d)]
+
+    x_h = state.x[host]
+    if periodic:
+        x_h = x_h + jnp.where((direction == 0)[:, None], shift[pair], 0.0)
     r_s = _rotate(frames[query], p_s)  # the node about its grain's centre, world frame
-    x_s = x_q + r_s
-    y_s = _rotate(f_h, x_s - x_h, transpose=True)
+    y_s = _rotate(frames[host], query_centre(slice(None)) + r_s - x_h, transpose=True)
     # Materialise the host-frame points: otherwise XLA fuses the gathers and transforms
-    # that make them into each of the 2^d corner gathers of the lookup and repeats them.
+    # that make them into each of the 2^d corner gathers of the lookup (measured slower
+    # on the CPU without it, although the barrier itself is gone from the compiled code).
     y_s = jax.lax.optimization_barrier(y_s)
-    if not params.smooth:
-        table = corner_table(templates) if use_corner_table(templates, cap) else None
-        phi_s, g_s = phi_lookup_linear(templates, None if templates.n_templates == 1
-                                       else th[slot], y_s, table,
-                                       columns=params.law == "point")
-    elif templates.n_templates == 1:
-        phi_s, g_s = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, params.smooth))(y_s)
-    else:
-        th_s = th[slot]
-        phi_s, g_s = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, params.smooth)
-                              )(th_s, y_s)
-    # Materialise the lookups: without the barrier XLA fuses the corner gathers into every
-    # consumer of Φ and the normal (the node law has several) and repeats them there. The
-    # point law keeps the gradient as d columns (materialising [S, d] interleaves: 0.5–0.8
-    # ms for 35k 3D nodes on the CPU; its one consumer gathers a row per pair); the node
-    # law was measured slower that way (its many consumers of the normal), so it keeps
-    # [S, d].
-    phi_s, g_s = jax.lax.optimization_barrier((phi_s, g_s))
-    if isinstance(g_s, tuple):
-        n_s = jnp.stack([sum(f_h[:, a, b] * g_s[b] for b in range(d)) for a in range(d)], -1)
-    else:
-        n_s = _rotate(f_h, g_s)  # world ∇Φ_host, outward of the host
+    if params.law == "node":
+        # The node law reads Φ and the normal in every column of its segment sum: fused
+        # there, XLA on the CPU recomputed the interpolation in each column. Evaluated
+        # once into buffers instead (docs/benchmarks.md, session 8).
+        phi_s, n_c = _evaluate_once(once, lambda y: (lambda ph, g: (ph, tuple(to_world(g))))(
+            *lookup(y)), y_s)
+    else:  # the point law needs the normal at one node per pair only (`to_world` there)
+        phi_s, g_c = jax.lax.optimization_barrier(lookup(y_s))
     pen = jnp.where(good, laws.penetration(phi_s, params.smooth_eps), 0.0)
-    sign = jnp.where(direction == 0, 1.0, -1.0)[:, None]
     xi = state.x[contacts.pairs[:, 0].clip(0, state.n_grains - 1)]
     xj = state.x[contacts.pairs[:, 1].clip(0, state.n_grains - 1)]
     if periodic:
@@ -1069,24 +1087,28 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         active_w = jnp.where(good, 0.5 * w_s, 0.0)
         on = (jax.nn.sigmoid(-phi_s / params.smooth_eps) if params.smooth_eps > 0
               else (pen > 0).astype(pen.dtype))
-        f_q = (t * active_w)[:, None] * n_s
-        k_node = dtdp * on * active_w
-        energy_node = e_dens * active_w
-        f_i = sign * f_q
-        fabs = laws.safe_sqrt(jnp.sum(f_q * f_q, -1))
+        tw = t * active_w
+        sgn = jnp.where(direction == 0, 1.0, -1.0)
+        f_i = [sgn * tw * n_c[a] for a in range(d)]  # force on grain i, per column
+        fabs = tw * laws.safe_sqrt(sum(c * c for c in n_c))
+        arm = [r_s[:, a] + 0.5 * pen * n_c[a] for a in range(d)]  # c_s − x_query
+        if d == 2:
+            cxf = [arm[0] * f_i[1] - arm[1] * f_i[0]]
+        else:
+            cxf = [arm[(a + 1) % 3] * f_i[(a + 2) % 3] - arm[(a + 2) % 3] * f_i[(a + 1) % 3]
+                   for a in range(3)]
         # One segment sum of every per-node column, per pair direction (seven separate
         # sums over the pairs cost 8 of the 15.7 ms of the node-law ellipsoid narrow phase
         # on the CPU). Arms about the query grain's centre (a grain size: no cancellation
         # in float32); with r = x_j − x_i and per direction a = 0 (query i), 1 (query j):
         # τ_i = Σ_a A_a + r × F_1, τ_j = −Σ_a A_a + r × F_0, A_a = Σ arm × f_i, F_a = Σ f_i.
-        arm = r_s + 0.5 * pen[:, None] * n_s  # the contact point c_s − x_query
-        cxf = cross(arm, f_i)  # [cap] in 2D (the z-component), [cap, 3] in 3D
         cols = jax.ops.segment_sum(
-            jnp.concatenate([f_i, fabs[:, None], fabs[:, None] * arm, cxf.reshape(cap, -1),
-                             k_node[:, None], energy_node[:, None]], 1),
+            jnp.stack(f_i + [fabs] + [fabs * a for a in arm] + cxf
+                      + [dtdp * on * active_w, e_dens * active_w], 1),
             slot, num_segments=2 * p, indices_are_sorted=True).reshape(p, 2, -1)
         f_dir, fs_dir, b_dir = cols[..., :d], cols[..., d], cols[..., d + 1:2 * d + 1]
-        a_sum = cols[..., 2 * d + 1:-2].sum(1).reshape((p,) + cxf.shape[1:])
+        a_sum = cols[..., 2 * d + 1:-2].sum(1)
+        a_sum = a_sum[:, 0] if d == 2 else a_sum
         r = xj - xi
         f_el = f_dir.sum(1)
         ti = a_sum + cross(r, f_dir[:, 1])
@@ -1107,13 +1129,15 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
                                     indices_are_sorted=True)
         has = first < cap
         fc = jnp.minimum(first, cap - 1)
-        nn = n_s[fc]
+        nn = jnp.stack(to_world([c[fc] for c in g_c], fc), -1)
         nlen = laws.safe_sqrt(jnp.sum(nn * nn, -1, keepdims=True))
         nhat = nn / jnp.where(nlen > 0, nlen, 1.0)
         delta = jnp.where(has, dmax, 0.0)
-        f_i = (sign[fc] * params.k_n * delta[:, None]) * nhat
+        sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]
+        f_i = (sign * params.k_n * delta[:, None]) * nhat
         f_el = jnp.where(has[:, None], f_i, 0.0)
-        point = jnp.where(has[:, None], x_s[fc] + 0.5 * delta[:, None] * nhat, 0.0)
+        point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
+                          + 0.5 * delta[:, None] * nhat, 0.0)
         ti = cross(point - xi, f_el)
         tj = cross(point - xj, -f_el)
         k_eff = jnp.where(has, params.k_n, 0.0)
