@@ -68,6 +68,10 @@ from granjax.shape.templates import NODE_BLOCK
 DENSE_FILL = {2: 1.2, 3: 0.6}
 BLOCKS_PER_PAIR = {2: 4, 3: 6}
 NODE_SKIN_FRACTION = 0.25  # node-list margin / pair skin (see BroadPhase)
+#: Node buffers from this size up evaluate the node law's lookup once (`_evaluate_once`):
+#: the conditional adds ~1 s to each compile (2D, 4 disks: a step 4.4 → 5.1 s), the
+#: recomputation it saves ~0.5 ms per step at 3k nodes (YADE spheres) and ~1.3 ms at 35k.
+EVALUATE_ONCE_MIN_NODES = 2048
 SOFT_MARGIN = 40.0  # softplus(−40) ≈ 4e-18: culling beyond Φ > 40 ε drops nothing that matters
 
 
@@ -1036,8 +1040,6 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         w_s = weight[tq_s, node]
     host = hq[slot]
     query = qh[slot]
-    once = count >= 0  # true at run time: the predicate of `_evaluate_once`
-
     def query_centre(rows):  # x of the query grain of node rows (j at its image x_j + s)
         xq = state.x[query[rows]]
         if periodic:
@@ -1072,9 +1074,16 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     if params.law == "node":
         # The node law reads Φ and the normal in every column of its segment sum: fused
         # there, XLA on the CPU recomputed the interpolation in each column. Evaluated
-        # once into buffers instead (docs/benchmarks.md, session 8).
-        phi_s, n_c = _evaluate_once(once, lambda y: (lambda ph, g: (ph, tuple(to_world(g))))(
-            *lookup(y)), y_s)
+        # once into buffers instead where the buffer is large enough to repay the
+        # conditional's compile time (docs/benchmarks.md, session 8).
+        def world_lookup(y):
+            ph, g = lookup(y)
+            return ph, tuple(to_world(g))
+
+        if cap >= EVALUATE_ONCE_MIN_NODES:
+            phi_s, n_c = _evaluate_once(count >= 0, world_lookup, y_s)
+        else:
+            phi_s, n_c = world_lookup(y_s)
     else:  # the point law needs the normal at one node per pair only (`to_world` there)
         phi_s, g_c = jax.lax.optimization_barrier(lookup(y_s))
     pen = jnp.where(good, laws.penetration(phi_s, params.smooth_eps), 0.0)

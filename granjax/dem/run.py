@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
-from granjax.dem.step import _forces, critical_dt, refresh_forces, step
+from granjax.dem.step import _forces, contact_forces, critical_dt, energy, refresh_forces, step
 
 TRACE_COUNT = {"chunk": 0}
 
@@ -130,7 +130,7 @@ MAX_CACHED_PROGRAMS = 8
 def _bound_compile_cache() -> bool:
     """Clear the chunk / evaluation compile caches if they hold more than MAX_CACHED_PROGRAMS."""
     cleared = False
-    for fn in (_chunk_jit, _evaluate_jit):
+    for fn in (_chunk_jit, _evaluate_jit, contact_forces, refresh_forces, energy):
         size = getattr(fn, "_cache_size", None)  # jax.jit's cache size (JAX >= 0.4.26)
         if size is not None and size() > MAX_CACHED_PROGRAMS:
             fn.clear_cache()

@@ -146,12 +146,17 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks), g.nodes, out
 
 
+# The public evaluations are compiled (one program per shape): called op by op, as
+# host-side code does (a packing's final measurement), each call compiled every primitive
+# of the narrow phase separately (~0.5 s per call of a 12-grain 2D packing, measured).
+@jax.jit
 def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
     """Recompute ``state.force``/``torque`` at the current configuration without advancing springs."""
     force, torque, *_ = _forces(state, contacts, templates, params, increment=False)
     return state.replace(force=force, torque=torque)
 
 
+@jax.jit
 def contact_forces(state: State, contacts: Contacts, templates, params: Params) -> ContactForces:
     """Per-contact forces, contact points, overlaps and per-grain F^n_i = Σ_j |F^n_ij| (SPEC D7).
 
@@ -197,6 +202,7 @@ def step(state: State, contacts: Contacts, templates, params: Params):
     return state, contacts
 
 
+@jax.jit
 def energy(state: State, contacts: Contacts, templates, params: Params):
     """(kinetic, gravitational potential, elastic contact energy), J (2D: per unit thickness).
 

@@ -184,11 +184,13 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_node_law_pair_sums_equal_a_per_node_reference(dim):
+def test_node_law_pair_sums_equal_a_per_node_reference(dim, monkeypatch):
     # The narrow phase reduces per-node columns in one segment sum per pair direction and
     # derives τ_j and the contact point from them; here every node of both directions is
     # summed directly: F_i = Σ f_i, τ_i = Σ (c − x_i) × f_i, τ_j = Σ (c − x_j) × (−f_i),
     # point = Σ |f| c / Σ |f|, with c = node + ½ pen n (same law, independent algebra).
+    # Both ways of evaluating the lookup are checked: fused into its consumers (small node
+    # buffers) and once inside a conditional (`_evaluate_once`, large buffers).
     from granjax.dem.integrate import cross, rotation_matrix
 
     if dim == 2:
@@ -204,7 +206,15 @@ def test_node_law_pair_sums_equal_a_per_node_reference(dim):
     p = dem.make_params(dim, dt=1e-7, k_n=1e9, gravity=[0.0] * dim)
     bp = dem.BroadPhase(tmpl, skin=R, verbose=False)
     c = bp.build(s, p)
-    g = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
+    geoms, grads = [], []
+    for threshold in (10**9, 0):  # fused lookup, then the conditional for any buffer size
+        monkeypatch.setattr(contact, "EVALUATE_ONCE_MIN_NODES", threshold)
+        geoms.append(jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c))
+        energy = lambda xx: contact.narrow_phase(s.replace(x=xx), c, tmpl, p).energy.sum()
+        grads.append(np.asarray(jax.jit(jax.grad(energy))(s.x)))
+    # the same function either way, so the same gradient (round-off: sums in another order)
+    assert np.abs(grads[0]).max() > 0
+    np.testing.assert_allclose(grads[1], grads[0], rtol=0, atol=1e-12 * np.abs(grads[0]).max())
     k = int(np.argmax(np.asarray(c.pairs)[:, 0] == 0))  # the slot of pair (0, 1)
     assert tuple(np.asarray(c.pairs)[k]) == (0, 1)
 
@@ -231,8 +241,11 @@ def test_node_law_pair_sums_equal_a_per_node_reference(dim):
     assert np.linalg.norm(f_i) > 0 and wsum > 0  # the grains overlap
     # float64: sums of ~100 nodes in another order → round-off, 1e-12 of each quantity's scale
     scale_f, scale_t = np.abs(f_i).max(), np.abs(f_i).max() * R
-    np.testing.assert_allclose(np.asarray(g.f_el)[k], f_i, rtol=0, atol=1e-12 * scale_f)
-    np.testing.assert_allclose(np.asarray(g.torque_i)[k], tau_i, rtol=0, atol=1e-12 * scale_t)
-    np.testing.assert_allclose(np.asarray(g.torque_j)[k], tau_j, rtol=0, atol=1e-12 * scale_t)
-    np.testing.assert_allclose(np.asarray(g.point)[k], csum / wsum, rtol=0, atol=1e-12 * R)
+    for g in geoms:
+        np.testing.assert_allclose(np.asarray(g.f_el)[k], f_i, rtol=0, atol=1e-12 * scale_f)
+        np.testing.assert_allclose(np.asarray(g.torque_i)[k], tau_i, rtol=0,
+                                   atol=1e-12 * scale_t)
+        np.testing.assert_allclose(np.asarray(g.torque_j)[k], tau_j, rtol=0,
+                                   atol=1e-12 * scale_t)
+        np.testing.assert_allclose(np.asarray(g.point)[k], csum / wsum, rtol=0, atol=1e-12 * R)
     assert np.abs(tau_i).max() > 1e-3 * scale_t  # a non-round pair: the torques are not ~0
