@@ -1040,6 +1040,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         w_s = weight[tq_s, node]
     host = hq[slot]
     query = qh[slot]
+
     def query_centre(rows):  # x of the query grain of node rows (j at its image x_j + s)
         xq = state.x[query[rows]]
         if periodic:
