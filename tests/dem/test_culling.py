@@ -178,7 +178,7 @@ def test_wall_phase_culling_keeps_every_contributing_node(rng):
         p = dem.make_params(3, dt=1e-7, k_n=1e9 if law == "node" else 1e4, law=law,
                             gravity=[0.0, 0.0, -9.81], walls=box)
         s = dem.init_state(x, tmpl, orientation=ori)
-        culled = contact.wall_phase(s, tmpl, p, n * box.n_walls * k)
+        culled = jax.jit(contact.wall_phase, static_argnums=3)(s, tmpl, p, n * box.n_walls * k)
         assert int(culled.n_nodes) < n * box.n_walls * k / 4  # the culling does cull
         f, delta, energy = _wall_reference(s, tmpl, p)
         assert np.sum(delta > 0) >= n // 2

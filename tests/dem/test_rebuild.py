@@ -119,10 +119,12 @@ def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
         c = xi + centre  # orientation 0
         dist = np.stack([c[:, 0], c[:, 1], 10 * R - c[:, 0], 10 * R - c[:, 1]], 1)
         expect += int(np.sum(dist < rho[:, None]))
-    needed = int(contact.count_wall_candidates(s, tmpl, box, 0.0))
+    needed = int(jax.jit(contact.count_wall_candidates)(s, tmpl, box, 0.0))
     assert needed == expect and 0 < needed < 3 * 4 * k
-    full = contact.wall_phase(s, tmpl, p, 3 * 4 * k)  # room for every triple
-    tight = contact.wall_phase(s, tmpl, p, needed)  # exactly the triples within reach
+    # (compiled: op by op every primitive of the wall phase compiles on its own, ~30 s)
+    wall_phase = jax.jit(contact.wall_phase, static_argnums=3)
+    full = wall_phase(s, tmpl, p, 3 * 4 * k)  # room for every triple
+    tight = wall_phase(s, tmpl, p, needed)  # exactly the triples within reach
     assert int(tight.n_nodes) == needed
     for a, b in ((full.f_el, tight.f_el), (full.torque_i, tight.torque_i),
                  (full.delta, tight.delta), (full.energy, tight.energy)):
