@@ -79,11 +79,13 @@ SOFT_MARGIN = 40.0  # softplus(−40) ≈ 4e-18: culling beyond Φ > 40 ε drops
 class NodeList:
     """The narrow phase's culled-in nodes, kept between steps (a node-level Verlet list).
 
-    Built by the two culling stages of `build_node_list` with the extra margin ``skin``
+    Built by the three culling stages of `build_node_list` with the extra margin ``skin``
     and reused while no grain has moved a body point by more than skin/2 since (centre
     displacement + 2 sin(θ/2) × bounding radius for a rotation θ; `node_list_stale`):
     a node that can touch its host now was then within the margin of the host's bounding
-    sphere and cover (triangle inequality on both grains' motion). The narrow phase
+    sphere and cover (triangle inequality on both grains' motion), and its level-set
+    value was below margin + L·skin (it has moved by less than skin in the host's frame
+    and Φ is L-Lipschitz, `lookup_lipschitz`). The narrow phase
     rebuilds it itself (a `lax.cond`) when it is stale, when ``valid`` is False (the
     pair list was rebuilt) or when a grain's ``active`` flag changed.
     """
@@ -103,11 +105,16 @@ class NodeList:
     valid: jnp.ndarray
     """[] bool: built for the current pair list."""
     count: jnp.ndarray
-    """[] int32 nodes culled in at the build (> C: overflow, the list holds the first C)."""
+    """[] int32 nodes listed at the build (> C: overflow, the list holds the first C)."""
     n_blocks: jnp.ndarray
     """[] int32 node blocks culled in at the build (> block_capacity: overflow)."""
     skin: jnp.ndarray
     """[] extra culling margin, m."""
+    n_cover: Any = None
+    """[] int32 nodes that passed the cover test at the build (> cover_capacity: overflow)."""
+    lip: Any = None
+    """[] Lipschitz bound of the lookup used by the level-set test (`lookup_lipschitz`);
+    None or ≤ 0: no level-set test (every node that passes the cover test is listed)."""
 
 
 @struct.dataclass
@@ -127,7 +134,7 @@ class Contacts:
     n_pairs_needed: jnp.ndarray
     """[] int32 pairs found at the build (> P means overflow)."""
     n_nodes_needed: jnp.ndarray
-    """[] int32 largest number of culled-in nodes seen since the build (> node_capacity: overflow)."""
+    """[] int32 largest number of listed nodes seen since the build (> node_capacity: overflow)."""
     stale: jnp.ndarray
     """[] bool: a grain moved more than skin/2 since the build."""
     n_walls_needed: jnp.ndarray
@@ -140,8 +147,13 @@ class Contacts:
     block_capacity: overflow); None counts as 0."""
     nodes: Any = None
     """`NodeList` of the narrow phase (None: culled afresh at every evaluation)."""
+    n_cover_needed: Any = None
+    """[] int32 largest number of nodes that passed the cover test at a node-list build
+    since the pair-list build (> cover_capacity: overflow); None counts as 0."""
     node_capacity: int = struct.field(pytree_node=False, default=1024)
-    """size of the compacted node buffer of the narrow phase."""
+    """size of the node list: the nodes the narrow phase looks up at every step."""
+    cover_capacity: int = struct.field(pytree_node=False, default=1024)
+    """size of the buffer of nodes that passed the cover test (a node-list build only)."""
     block_capacity: int = struct.field(pytree_node=False, default=256)
     """size of the compacted node-block buffer of the narrow phase (its first culling stage)."""
     wall_capacity: int = struct.field(pytree_node=False, default=64)
@@ -157,6 +169,8 @@ class Contacts:
                 | (self.n_walls_needed > self.wall_capacity))
         if self.n_blocks_needed is not None:
             over = over | (self.n_blocks_needed > self.block_capacity)
+        if self.n_cover_needed is not None:
+            over = over | (self.n_cover_needed > self.cover_capacity)
         return over
 
 
@@ -174,6 +188,7 @@ class PairGeometry:
     n_nodes: jnp.ndarray   # [] culled-in nodes (grain–grain only)
     shift: Any = None      # [P, d] image shift s: j acts from x_j + s (grain–grain; None: walls)
     n_blocks: Any = None   # [] culled-in node blocks (grain–grain only)
+    n_cover: Any = None    # [] nodes that passed the cover test at the list's build
     nodes: Any = None      # the `NodeList` used (rebuilt if it was stale; grain–grain only)
 
 
@@ -312,6 +327,59 @@ def phi_lookup_linear(templates, t, y, table=None, columns: bool = False):
     return value + h * dist, (tuple(grad) if columns else jnp.stack(grad, -1))
 
 
+def lookup_lipschitz(templates, margin: float, skin: float) -> float:
+    """A Lipschitz bound L of the (bi/tri)linear lookup `phi_lookup_linear` where it matters
+    for the node list's level-set test Φ < margin + L·skin (`NodeList`), which is exact with it.
+
+    A listed-out node (Φ ≥ cut = margin + L·skin at the build) that touches later
+    (Φ < margin) has crossed the band margin ≤ Φ ≤ cut along its path, shorter than skin
+    in the host's frame; in the band Φ drops by cut − margin = L·skin, so L only has to
+    bound |∇Φ| in the cells whose corner values reach into the band (not at the medial
+    axis deep inside, where a sphere's sampled distance has corner gradients up to √d).
+    Inside a cell |∇Φ| is largest at a corner (each component is constant along its own
+    axis and multilinear in the others, so |∇Φ|² is convex along every axis), where it is
+    the vector of the cell's edge differences / h. The band depends on L, so L starts at
+    √d and is lowered to the band's value (the smaller band's cells are a subset). Outside
+    the grid Φ continues as Φ(x_c) + |y − x_c|, with gradient norm ≤ √(1 + L²): a node
+    outside can reach Φ < margin only through the grid, so L suffices where the grid's
+    boundary values are all ≥ cut, else √(1 + L²) is returned. Host-side numpy, once
+    per broad phase (per contact margin)."""
+    phi = np.asarray(templates.phi, np.float64)
+    shapes = np.asarray(templates.grid_shape)
+    spacing = np.asarray(templates.spacing, np.float64).reshape(-1)
+    d = phi.ndim - 1
+    cells, bounds = [], []
+    for t in range(phi.shape[0]):
+        n = [int(v) for v in shapes[t]]
+        g = phi[(t,) + tuple(slice(0, v) for v in n)]
+        h = float(spacing[t])
+        diffs = [np.diff(g, axis=k) / h for k in range(d)]
+        g2 = lo = hi = None
+        for corner in np.ndindex(*(2,) * d):
+            cell = tuple(slice(o, o + v - 1) for o, v in zip(corner, n))
+            sq = sum(diffs[k][tuple(slice(None) if j == k else cell[j] for j in range(d))] ** 2
+                     for k in range(d))
+            val = g[cell]
+            g2 = sq if g2 is None else np.maximum(g2, sq)
+            lo = val if lo is None else np.minimum(lo, val)
+            hi = val if hi is None else np.maximum(hi, val)
+        cells.append((np.sqrt(g2).ravel(), lo.ravel(), hi.ravel()))
+        bounds.append(min(float(np.min(np.take(g, i, axis=k))) for k in range(d) for i in (0, -1)))
+    lip = math.sqrt(d)
+    for _ in range(20):
+        cut = margin + lip * skin
+        band = max(float(np.max(gn[(lo <= cut) & (hi >= margin)], initial=0.0))
+                   for gn, lo, hi in cells)
+        if band <= lip:
+            lip = max(band, 1e-3)
+            break
+        lip = band
+    cut = margin + lip * skin
+    if min(bounds) < cut:
+        lip = math.sqrt(1.0 + lip * lip)
+    return lip * (1.0 + 1e-6)  # (1e-6: round-off of the float32 lookup's arithmetic)
+
+
 # ------------------------------------------------------------------------------ frames
 def _frames(state):
     return jax.vmap(rotation_matrix)(state.orientation)
@@ -424,7 +492,7 @@ class BroadPhase:
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
                  node_capacity: int | None = None, wall_capacity: int | None = None,
                  block_capacity: int | None = None, domain=None, verbose: bool = True,
-                 node_skin: float | None = None):
+                 node_skin: float | None = None, cover_capacity: int | None = None):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
         if node_skin is not None and not node_skin >= 0:
@@ -439,12 +507,15 @@ class BroadPhase:
                           else float(node_skin))
         self.capacity = capacity
         self.node_capacity = node_capacity
+        self.cover_capacity = cover_capacity
         self.block_capacity = block_capacity
         self.wall_capacity = wall_capacity
         # Buffers the user did not size are sized here for the dense state a run heads for
         # (see `build` and `grow`); user-given sizes are kept and grown only on overflow.
         self.auto = {"pairs": capacity is None, "nodes": node_capacity is None,
-                     "blocks": block_capacity is None, "walls": wall_capacity is None}
+                     "cover": cover_capacity is None, "blocks": block_capacity is None,
+                     "walls": wall_capacity is None}
+        self._lip = {}  # Lipschitz bound of the lookup per contact margin (`lookup_lipschitz`)
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.radius)))
         self.cutoff = 2 * self.r_max + self.skin
@@ -461,8 +532,8 @@ class BroadPhase:
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity", "period"))
         self._count_nodes = jax.jit(count_culled, static_argnames=("smooth_margin", "period"))
         self._count_walls = jax.jit(count_wall_candidates)
-        self._node_list = jax.jit(fresh_node_list,
-                                  static_argnames=("block_capacity", "node_capacity"))
+        self._node_list = jax.jit(fresh_node_list, static_argnames=(
+            "block_capacity", "cover_capacity", "node_capacity"))
 
     def _set_period(self, params, dim: int):
         """Adopt ``params.period`` / ``origin`` (validated against the cutoff); a change reallocates."""
@@ -598,18 +669,25 @@ class BroadPhase:
             ft = jnp.zeros((cap, d), state.x.dtype)
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
-        if self.node_capacity is None or self.block_capacity is None:
+        if params.smooth:  # the level-set test bounds the linear lookup only
+            lip = 0.0
+        else:
+            key = float(margin)
+            if key not in self._lip:
+                self._lip[key] = lookup_lipschitz(self.templates, key, self.node_skin)
+            lip = self._lip[key]
+        if self.cover_capacity is None or self.block_capacity is None:
             n_blk, cnt = (int(v) for v in self._count_nodes(
                 state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period))
             if self.block_capacity is None:
                 self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
                                           BLOCKS_PER_PAIR[d] * cap)
-            if self.node_capacity is None:
+            if self.cover_capacity is None:
                 # nodes per block in reach are a property of the shapes: measured now where
                 # enough blocks are in reach, else learned at the first overflow (`grow`)
                 per_block = cnt / n_blk if n_blk >= 0.1 * self.block_capacity else 0.0
-                self.node_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128,
-                                         int(math.ceil(per_block * self.block_capacity)))
+                self.cover_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128,
+                                          int(math.ceil(per_block * self.block_capacity)))
         n_wall_slots = n * w * -(-self.templates.max_nodes // NODE_BLOCK[state.dim])
         if self.wall_capacity is None:
             # (grain, wall, node block) triples within reach now or after a skin's motion,
@@ -617,9 +695,23 @@ class BroadPhase:
             cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
             self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
         shift = None if period is None else pair_shift(state.x, pairs, period)
-        nodes = self._node_list(state, pairs, self.templates, margin, shift, self.node_skin,
-                                block_capacity=int(self.block_capacity),
-                                node_capacity=int(self.node_capacity))
+        build = functools.partial(self._node_list, state, pairs, self.templates, margin, shift,
+                                  self.node_skin, block_capacity=int(self.block_capacity),
+                                  cover_capacity=int(self.cover_capacity), lip=lip)
+        if self.node_capacity is None:
+            # the list as long as the cover buffer cannot overflow; its first slots are the
+            # list of any shorter length (compacted in order), so it is cut, not rebuilt
+            nodes = build(node_capacity=int(self.cover_capacity))
+            cnt = int(nodes.count)
+            listed_per_block = (cnt / int(nodes.n_blocks)
+                                if int(nodes.n_blocks) >= 0.1 * self.block_capacity else 0.0)
+            self.node_capacity = min(max(int(math.ceil(1.5 * cnt)) + 64, 128,
+                                         int(math.ceil(listed_per_block * self.block_capacity))),
+                                     int(self.cover_capacity))
+            k = self.node_capacity
+            nodes = nodes.replace(slot=nodes.slot[:k], node=nodes.node[:k], good=nodes.good[:k])
+        else:
+            nodes = build(node_capacity=int(self.node_capacity))
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),
@@ -627,7 +719,9 @@ class BroadPhase:
                         n_walls_needed=jnp.zeros((), jnp.int32),
                         bond=None if old is None else old.bond,
                         n_blocks_needed=nodes.n_blocks, nodes=nodes,
+                        n_cover_needed=nodes.n_cover,
                         node_capacity=int(self.node_capacity),
+                        cover_capacity=int(self.cover_capacity),
                         block_capacity=int(self.block_capacity),
                         wall_capacity=int(min(self.wall_capacity, max(n_wall_slots, 1))))
 
@@ -662,39 +756,44 @@ class BroadPhase:
     def _scale_auto(self, factor: float) -> None:
         """The pair list grew by ``factor``: grow the automatic narrow-phase buffers with it
         (the chunk recompiles for the new pair capacity anyway)."""
-        for kind, attr in (("nodes", "node_capacity"), ("blocks", "block_capacity")):
+        for kind, attr in (("nodes", "node_capacity"), ("cover", "cover_capacity"),
+                           ("blocks", "block_capacity")):
             if self.auto[kind] and getattr(self, attr) is not None:
                 setattr(self, attr, int(math.ceil(factor * getattr(self, attr))))
 
-    def grow(self, n_nodes: int, n_blocks: int | None, n_walls: int) -> bool:
-        """Grow the node / block / wall buffers that the needs of a chunk overflow; True if any.
+    def grow(self, n_nodes: int, n_blocks: int | None, n_walls: int,
+             n_cover: int | None = None) -> bool:
+        """Grow the node / cover / block / wall buffers that the needs of a chunk overflow;
+        True if any.
 
         An overflowed buffer gets 1.5 × the need. Automatic buffers (not sized by the
-        user) grow further, as every growth recompiles the chunk: the node buffer to the
-        nodes per block just measured × the block buffer, the wall buffer at least
-        doubles, and an automatic buffer filled over ¾ grows along with any other
+        user) grow further, as every growth recompiles the chunk: the node and cover
+        buffers to their nodes per block just measured × the block buffer, the wall buffer
+        at least doubles, and an automatic buffer filled over ¾ grows along with any other
         (one recompile instead of two).
         """
-        need = {"nodes": int(n_nodes), "blocks": None if n_blocks is None else int(n_blocks),
-                "walls": int(n_walls)}
-        attr = {"nodes": "node_capacity", "blocks": "block_capacity", "walls": "wall_capacity"}
-        what = {"nodes": "narrow-phase node buffer overflow: {} nodes needed",
+        need = {"nodes": int(n_nodes), "cover": None if n_cover is None else int(n_cover),
+                "blocks": None if n_blocks is None else int(n_blocks), "walls": int(n_walls)}
+        attr = {"nodes": "node_capacity", "cover": "cover_capacity", "blocks": "block_capacity",
+                "walls": "wall_capacity"}
+        what = {"nodes": "narrow-phase node list overflow: {} nodes needed",
+                "cover": "narrow-phase cover buffer overflow: {} nodes passed the cover test",
                 "blocks": "narrow-phase block buffer overflow: {} node blocks needed",
                 "walls": "wall-phase buffer overflow: {} (grain, wall, node block) triples "
                          "within reach"}
-        pad = {"nodes": 64, "blocks": 16, "walls": 16}
-        over = [k for k in ("blocks", "nodes", "walls")
-                if need[k] is not None and need[k] > getattr(self, attr[k])]
+        pad = {"nodes": 64, "cover": 64, "blocks": 16, "walls": 16}
+        kinds = ("blocks", "cover", "nodes", "walls")
+        over = [k for k in kinds if need[k] is not None and need[k] > getattr(self, attr[k])]
         if not over:
             return False
-        full = [k for k in ("blocks", "nodes", "walls") if k not in over and self.auto[k]
+        full = [k for k in kinds if k not in over and self.auto[k]
                 and need[k] is not None and need[k] > 0.75 * getattr(self, attr[k])]
         for k in over + full:
             old = getattr(self, attr[k])
             new = int(math.ceil(1.5 * need[k])) + pad[k]
             if self.auto[k] and k == "walls":
                 new = max(new, 2 * old)
-            if self.auto[k] and k == "nodes" and need["blocks"]:
+            if self.auto[k] and k in ("nodes", "cover") and need["blocks"]:
                 blocks = max(self.block_capacity,
                              int(math.ceil(1.5 * need["blocks"])) + pad["blocks"]
                              if "blocks" in over + full else 0)
@@ -704,6 +803,8 @@ class BroadPhase:
                       f"reallocating with capacity {new}")
             self.reallocations.append((k, old, new))
             setattr(self, attr[k], new)
+        if self.auto["nodes"] and self.node_capacity > self.cover_capacity:
+            self.node_capacity = self.cover_capacity  # the list never holds more than the cover
         return True
 
 
@@ -907,10 +1008,38 @@ def _compact_rows(flags, size: int):
     return owner, jnp.minimum(col, b - 1), good
 
 
+def _listed_points(state, pairs, templates, frames, slot, node, shift=None):
+    """For listed nodes (pair direction ``slot``, template ``node``): the query grain's
+    template node p and its world-frame arm r = R_q p, the host-frame point
+    y = R_hᵀ(x_q + r − x_h) (periodic: j at x_j + s), and the per-slot grain indices."""
+    n = state.n_grains
+    pair = slot // 2
+    direction = slot % 2
+    pi = jnp.minimum(pairs[:, 0], n - 1)
+    pj = jnp.minimum(pairs[:, 1], n - 1)
+    qh = jnp.stack([pi, pj], 1).reshape(-1)  # query grain of each pair direction
+    hq = jnp.stack([pj, pi], 1).reshape(-1)  # host grain
+    host = hq[slot]
+    query = qh[slot]
+    tq_s = None if templates.n_templates == 1 else state.template[qh][slot]
+    th_s = None if templates.n_templates == 1 else state.template[hq][slot]
+    p_s = templates.nodes[0][node] if tq_s is None else templates.nodes[tq_s, node]
+    xq = state.x[query]
+    x_h = state.x[host]
+    if shift is not None:
+        xq = xq + jnp.where((direction == 1)[:, None], shift[pair], 0.0)
+        x_h = x_h + jnp.where((direction == 0)[:, None], shift[pair], 0.0)
+    r_s = _rotate(frames[query], p_s)  # the node about its grain's centre, world frame
+    y_s = _rotate(frames[host], xq + r_s - x_h, transpose=True)
+    return dict(pair=pair, direction=direction, host=host, query=query, tq=tq_s, th=th_s,
+                r=r_s, y=y_s)
+
+
 def build_node_list(state, pairs, templates, margin, shift, block_capacity: int,
-                    node_capacity: int):
-    """The narrow phase's culling: (slot, node, good, n_blocks, count) of the nodes that may
-    touch their host within ``margin`` (see `narrow_phase`); ``shift`` [P, d] or None."""
+                    cover_capacity: int, node_capacity: int, phi_cut=None):
+    """The narrow phase's culling: (slot, node, good, n_blocks, n_cover, count) of the nodes
+    that may touch their host within ``margin`` (see `narrow_phase`); ``shift`` [P, d] or
+    None. ``phi_cut``: also drop the nodes whose host Φ (linear lookup) is ≥ phi_cut."""
     frames = _frames(state)
     bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(state, pairs, templates, frames,
                                                               margin, shift)
@@ -927,12 +1056,24 @@ def build_node_list(state, pairs, templates, margin, shift, block_capacity: int,
                                         cover[1].reshape(p * 2, -1)[brow])
     nmask = _node_test(nb[tq_b, bk], mb[tq_b, bk] & bgood[:, None], dvec.reshape(-1, d)[brow],
                        reach.reshape(-1)[brow], cov_b)  # [bcap, B]
-    # stage 2: compact the nodes that can touch
-    count = jnp.sum(nmask).astype(jnp.int32)
-    bslot, col, good = _compact_rows(nmask, node_capacity)
+    # stage 2: compact the nodes inside the host's bounding sphere and cover
+    n_cover = jnp.sum(nmask).astype(jnp.int32)
+    bslot, col, good = _compact_rows(nmask, cover_capacity)
     slot = brow[bslot]  # index into [P * 2]
     node = jnp.minimum(bk[bslot] * bsz + col, m - 1)
-    return slot, node, good, n_blocks, count
+    if phi_cut is None:
+        keep = good
+    else:  # stage 3: the host's level set at the node (one lookup per node, at the build)
+        pts = _listed_points(jax.lax.stop_gradient(state), pairs, templates,
+                             jax.lax.stop_gradient(frames), slot, node,
+                             None if shift is None else jax.lax.stop_gradient(shift))
+        table = corner_table(templates) if use_corner_table(templates, cover_capacity) else None
+        phi_s, _ = phi_lookup_linear(templates, pts["th"], pts["y"], table)
+        keep = good & (jax.lax.stop_gradient(phi_s) < phi_cut)
+    # stage 3 (or the identity): compact the nodes kept into the list
+    count = jnp.sum(keep).astype(jnp.int32)
+    row, _, good = _compact_rows(keep[:, None], node_capacity)
+    return slot[row], node[row], good, n_blocks, n_cover, count
 
 
 def _rotation_chord(q, q_ref):
@@ -956,14 +1097,21 @@ def node_list_stale(state, nodes: NodeList, templates):
 
 
 def fresh_node_list(state, pairs, templates, margin, shift, skin, block_capacity: int,
-                    node_capacity: int) -> NodeList:
-    """A `NodeList` built at ``state`` with culling margin ``margin`` + ``skin``."""
+                    cover_capacity: int, node_capacity: int, lip=None) -> NodeList:
+    """A `NodeList` built at ``state`` with culling margin ``margin`` + ``skin`` (and, with
+    a Lipschitz bound ``lip`` > 0, the level-set test Φ < margin + lip·skin)."""
     skin = jnp.asarray(skin, state.x.dtype)
-    slot, node, good, n_blocks, count = build_node_list(
-        state, pairs, templates, margin + skin, shift, block_capacity, node_capacity)
+    lip = jnp.zeros((), state.x.dtype) if lip is None else jnp.asarray(lip, state.x.dtype)
+    # lip ≤ 0: no level-set test (an infinite cut); the comparison keeps the cut finite
+    # wherever it is used, so no inf·0
+    cut = jnp.where(lip > 0, margin + lip * skin, jnp.inf)
+    slot, node, good, n_blocks, n_cover, count = build_node_list(
+        state, pairs, templates, margin + skin, shift, block_capacity, cover_capacity,
+        node_capacity, phi_cut=cut)
     return NodeList(slot=slot, node=node, good=good, x_ref=jax.lax.stop_gradient(state.x),
                     q_ref=jax.lax.stop_gradient(state.orientation), active_ref=state.active,
-                    valid=jnp.ones((), bool), count=count, n_blocks=n_blocks, skin=skin)
+                    valid=jnp.ones((), bool), count=count, n_blocks=n_blocks, skin=skin,
+                    n_cover=n_cover, lip=lip)
 
 
 def _evaluate_once(pred, fn, *args):
@@ -1008,38 +1156,26 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     p = contacts.pairs.shape[0]
     d = state.dim
     cap = contacts.node_capacity
+    ccap = contacts.cover_capacity
     nl = contacts.nodes
     if nl is None or nl.slot.shape[0] != cap:  # no list (or one of another size): cull now
         skin = 0.0 if nl is None else nl.skin
+        lip = (0.0 if params.smooth else 1.0) if nl is None else nl.lip
         nl = fresh_node_list(state, contacts.pairs, templates, margin, pshift, skin,
-                             contacts.block_capacity, cap)
+                             contacts.block_capacity, ccap, cap, lip)
     else:
         nl = jax.lax.cond(
             node_list_stale(state, nl, templates),
             lambda old: fresh_node_list(state, contacts.pairs, templates, margin, pshift,
-                                        old.skin, contacts.block_capacity, cap),
+                                        old.skin, contacts.block_capacity, ccap, cap, old.lip),
             lambda old: old, nl)
     slot, node, good = nl.slot, nl.node, nl.good
     n_blocks, count = nl.n_blocks, nl.count
-    pair = slot // 2
-    direction = slot % 2
-    n = state.n_grains
-    pi = jnp.minimum(contacts.pairs[:, 0], n - 1)
-    pj = jnp.minimum(contacts.pairs[:, 1], n - 1)
-    qh = jnp.stack([pi, pj], 1).reshape(-1)  # query grain of each pair direction
-    hq = jnp.stack([pj, pi], 1).reshape(-1)  # host grain
-    tq = state.template[qh]
-    th = state.template[hq]
-    weight = templates.node_weight
-    if templates.n_templates == 1:
-        p_s = templates.nodes[0][node]
-        w_s = weight[0][node]
-    else:
-        tq_s = tq[slot]
-        p_s = templates.nodes[tq_s, node]
-        w_s = weight[tq_s, node]
-    host = hq[slot]
-    query = qh[slot]
+    pts = _listed_points(state, contacts.pairs, templates, frames, slot, node, pshift)
+    pair, direction, host, query = pts["pair"], pts["direction"], pts["host"], pts["query"]
+    th_s, r_s, y_s = pts["th"], pts["r"], pts["y"]
+    w_s = (templates.node_weight[0][node] if templates.n_templates == 1
+           else templates.node_weight[pts["tq"], node])
 
     def query_centre(rows):  # x of the query grain of node rows (j at its image x_j + s)
         xq = state.x[query[rows]]
@@ -1050,24 +1186,18 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     def lookup(y):  # (Φ_host, host-frame ∇Φ_host as d columns [S]) at host-frame points y
         if not params.smooth:
             table = corner_table(templates) if use_corner_table(templates, cap) else None
-            return phi_lookup_linear(templates, None if templates.n_templates == 1
-                                     else th[slot], y, table, columns=True)
+            return phi_lookup_linear(templates, th_s, y, table, columns=True)
         if templates.n_templates == 1:
             ph, gs = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, True))(y)
         else:
             ph, gs = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, True)
-                              )(th[slot], y)
+                              )(th_s, y)
         return ph, tuple(gs[:, b] for b in range(d))
 
     def to_world(g, rows=slice(None)):  # host-frame columns at node rows → world [R, d]
         f_h = frames[host[rows]]
         return [sum(f_h[:, a, b] * g[b] for b in range(d)) for a in range(d)]
 
-    x_h = state.x[host]
-    if periodic:
-        x_h = x_h + jnp.where((direction == 0)[:, None], shift[pair], 0.0)
-    r_s = _rotate(frames[query], p_s)  # the node about its grain's centre, world frame
-    y_s = _rotate(frames[host], query_centre(slice(None)) + r_s - x_h, transpose=True)
     # Materialise the host-frame points: otherwise XLA fuses the gathers and transforms
     # that make them into each of the 2^d corner gathers of the lookup (measured slower
     # on the CPU without it, although the barrier itself is gone from the compiled code).
@@ -1154,7 +1284,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         energy = 0.5 * params.k_n * delta * delta
     return PairGeometry(f_el=f_el, k_eff=k_eff, delta=delta, point=point, torque_i=ti,
                         torque_j=tj, energy=energy, n_nodes=count, shift=shift,
-                        n_blocks=n_blocks, nodes=nl)
+                        n_blocks=n_blocks, nodes=nl, n_cover=nl.n_cover)
 
 
 def _wall_reach(state, templates, walls, margin):

@@ -81,7 +81,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         zd = jnp.zeros((npair, d), state.x.dtype)
         g = PairGeometry(f_el=zd, k_eff=z, delta=z, point=zd, torque_i=zt, torque_j=zt,
                          energy=z, n_nodes=jnp.zeros((), jnp.int32), shift=zd,
-                         n_blocks=jnp.zeros((), jnp.int32), nodes=contacts.nodes)
+                         n_blocks=jnp.zeros((), jnp.int32), nodes=contacts.nodes,
+                         n_cover=jnp.zeros((), jnp.int32))
     # periodic axes: j acts from its image nearest i (the narrow phase's per-pair shift)
     xj = state.x[jc] if params.period is None else state.x[jc] + g.shift
     vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
@@ -143,7 +144,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
         elastic_energy=g.energy.sum() + e_wall, shift=g.shift)
-    return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks), g.nodes, out
+    return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks, g.n_cover), g.nodes, out
 
 
 # The public evaluations are compiled (one program per shape): called op by op, as
@@ -183,7 +184,7 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    force, torque, ft, wft, (n_nodes, n_walls, n_blocks), nodes, _ = _forces(
+    force, torque, ft, wft, (n_nodes, n_walls, n_blocks, n_cover), nodes, _ = _forces(
         mid, contacts, templates, params, True)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
@@ -196,6 +197,8 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         n_walls_needed=jnp.maximum(contacts.n_walls_needed, n_walls),
         n_blocks_needed=(n_blocks if contacts.n_blocks_needed is None
                          else jnp.maximum(contacts.n_blocks_needed, n_blocks)),
+        n_cover_needed=(n_cover if contacts.n_cover_needed is None or n_cover is None
+                        else jnp.maximum(contacts.n_cover_needed, n_cover)),
         stale=contacts.stale | (moved > (0.5 * contacts.skin) ** 2))
     state = state.replace(x=x1, orientation=q1, v=v1, w=w1, force=force, torque=torque,
                           time=state.time + dt)

@@ -140,6 +140,7 @@ def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
     flat["__node_capacity"] = np.asarray(ck.node_capacity)
     flat["__wall_capacity"] = np.asarray(ck.wall_capacity)
     flat["__block_capacity"] = np.asarray(ck.block_capacity)
+    flat["__cover_capacity"] = np.asarray(ck.cover_capacity)
     atomic_write(run.checkpoint_dir / f"seed{k}.npz", lambda f: np.savez(f, **flat))
 
 
@@ -156,12 +157,13 @@ def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheck
     cap, ncap = int(flat.pop("__capacity")), int(flat.pop("__node_capacity"))
     wcap = int(flat.pop("__wall_capacity"))
     bcap = int(flat.pop("__block_capacity", 0)) or like.contacts.block_capacity
+    ccap = int(flat.pop("__cover_capacity", 0)) or like.contacts.cover_capacity
     restored = serialization.from_state_dict(like, _unflatten(flat))
     restored = jax.tree_util.tree_map(jnp.asarray, restored)
     contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap,
-                                         block_capacity=bcap)
+                                         block_capacity=bcap, cover_capacity=ccap)
     return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
-                            wall_capacity=wcap, block_capacity=bcap,
+                            wall_capacity=wcap, block_capacity=bcap, cover_capacity=ccap,
                             steps=jnp.asarray(restored.steps))
 
 

@@ -133,6 +133,7 @@ class PluviationCheckpoint:
     node_capacity: int = struct.field(pytree_node=False, default=0)
     wall_capacity: int = struct.field(pytree_node=False, default=0)
     block_capacity: int = struct.field(pytree_node=False, default=0)
+    cover_capacity: int = struct.field(pytree_node=False, default=0)
 
 
 @dataclasses.dataclass
@@ -282,11 +283,13 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
         contacts, steps = None, 0
         # A settled packing has ~Z/2 + skin neighbours per grain (2D: ≤ 3 pairs,
-        # 3D: ≤ 7) and ~10–15 culled-in nodes per pair (24 leaves room); starting there avoids the
+        # 3D: ≤ 7) and ~10–15 nodes per pair that pass the cover test (24 leaves room), of
+        # which the level-set test lists fewer; starting there avoids the
         # growth-and-recompile steps of the engine's loud overflow recovery.
         n = int(np.sum(counts))
         capacity = (3 if setup.dim == 2 else 8) * n + 16
-        node_capacity = 24 * capacity
+        cover_capacity = 24 * capacity
+        node_capacity = 12 * capacity
         # node blocks within reach of a partner: ~3–4 per direction of a touching pair in 2D
         # (8-node blocks), ~6 in 3D (16-node blocks), fewer for pairs in the skin only
         block_capacity = (8 if setup.dim == 2 else 14) * capacity
@@ -302,6 +305,7 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
         capacity, node_capacity = resume.capacity, resume.node_capacity
+        cover_capacity = resume.cover_capacity or None
         wall_capacity = resume.wall_capacity or None
         block_capacity = resume.block_capacity or None
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
@@ -313,7 +317,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     # function of (state, previous list, capacities), as after a resume.
     broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
-                                 block_capacity=block_capacity, domain=(box[0], box[1]),
+                                 block_capacity=block_capacity, cover_capacity=cover_capacity,
+                                 domain=(box[0], box[1]),
                                  verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
@@ -340,12 +345,14 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         capacity, node_capacity = int(contacts.capacity), int(contacts.node_capacity)
         wall_capacity = int(contacts.wall_capacity)
         block_capacity = int(contacts.block_capacity)
+        cover_capacity = int(contacts.cover_capacity)
         if on_checkpoint is not None:
             on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
                                                steps=jnp.asarray(steps), capacity=capacity,
                                                node_capacity=node_capacity,
                                                wall_capacity=wall_capacity,
-                                               block_capacity=block_capacity))
+                                               block_capacity=block_capacity,
+                                               cover_capacity=cover_capacity))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).

@@ -25,6 +25,15 @@ def _unculled(tmpl):
     return tmpl.replace(radius=tmpl.radius * 1e3, cover_center=None, cover_radius=None)
 
 
+def _full_contacts(c, tmpl):
+    """``c`` with buffers for every node of every listed pair and no level-set test (lip 0):
+    with `_unculled` templates the narrow phase then looks up every node."""
+    total = c.capacity * 2 * tmpl.max_nodes
+    k = -(-tmpl.max_nodes // NODE_BLOCK[tmpl.dim])
+    return c.replace(node_capacity=total, cover_capacity=total, block_capacity=c.capacity * 2 * k,
+                     nodes=c.nodes.replace(lip=jnp.zeros_like(c.nodes.lip)))
+
+
 def _cluster(dim, n, rng, spread):
     """n grain centres on a jittered lattice of pitch `spread` (overlapping for elongated grains)."""
     side = int(np.ceil(n ** (1 / dim)))
@@ -63,16 +72,77 @@ def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
     full_t = _unculled(tmpl)
     total = c.capacity * 2 * tmpl.max_nodes
     k = -(-tmpl.max_nodes // NODE_BLOCK[dim])
-    c_full = c.replace(node_capacity=total, block_capacity=c.capacity * 2 * k)
+    c_full = _full_contacts(c, tmpl)
     full = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))(s, c_full)
     touching = np.asarray(full.delta) > 0
     assert touching.sum() >= 4  # the lattice pitch makes several pairs overlap
     assert int(culled.n_nodes) < int(full.n_nodes) / 5  # the culling does cull
+    assert int(culled.n_nodes) < int(culled.n_cover)  # and so does the level-set test
     # Same nonzero terms in the same order: float64 round-off only (1e-12 of the largest).
     for f in ("f_el", "delta", "torque_i", "torque_j", "energy", "k_eff", "point"):
         a, b = np.asarray(getattr(culled, f)), np.asarray(getattr(full, f))
         scale = np.abs(b).max()
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * scale, err_msg=f)
+
+
+@pytest.mark.parametrize("kind", ["ellipse", "ellipsoid"])
+def test_level_set_test_keeps_every_node_that_can_touch_before_the_list_goes_stale(kind, rng):
+    """The node list's level-set stage (Φ < margin + L·skin at the build, `lookup_lipschitz`)
+    lists every node that can touch while no grain has moved a body point by skin/2."""
+    tmpl = _templates(kind)
+    dim = tmpl.dim
+    n = 9 if dim == 2 else 8
+    x, ori = _cluster(dim, n, rng, 2.8 * R)
+    s = dem.init_state(x, tmpl, orientation=ori)
+    p = dem.make_params(dim, dt=1e-7, k_n=1e9, gravity=[0.0] * dim)
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c = bp.build(s, p)
+    skin = float(c.nodes.skin)
+    lip = float(c.nodes.lip)
+    assert 1.0 <= lip < 1.3  # the band's bound on a sampled distance (√d would be 1.41 / 1.73)
+    # every grain moves (translation + rotation) by 0.45 skin at its bounding radius: still
+    # a fresh list, the pairs closing in by up to 0.9 skin
+    r = float(tmpl.radius[0])
+    step = 0.45 * skin
+    x1 = x - 0.5 * step * np.sign(x - x.mean(0)) / np.sqrt(dim)  # towards the centre, |Δx| = step/2
+    if dim == 2:
+        ori1 = ori + rng.choice([-1.0, 1.0], n) * 2 * np.arcsin(0.5 * 0.5 * step / r)
+    else:
+        axis = rng.standard_normal((n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        half = np.arcsin(0.5 * 0.5 * step / r)  # chord 2 sin(θ/2) r = step / 2
+        dq = np.concatenate([np.cos(half)[None].repeat(n)[:, None],
+                             np.sin(half) * axis], 1)
+        w0, v0 = dq[:, :1], dq[:, 1:]
+        w1, v1 = ori[:, :1], ori[:, 1:]
+        ori1 = np.concatenate([w0 * w1 - np.sum(v0 * v1, 1, keepdims=True),
+                               w0 * v1 + w1 * v0 + np.cross(v0, v1)], 1)
+    s1 = s.replace(x=jnp.asarray(x1), orientation=jnp.asarray(ori1))
+    assert not bool(contact.node_list_stale(s1, c.nodes, tmpl))
+    nphase = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))
+    moved = nphase(s1, c)
+    assert int(moved.nodes.n_blocks) == int(c.nodes.n_blocks)  # the list was reused, not rebuilt
+    full_t = _unculled(tmpl)
+    fphase = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))
+    full = fphase(s1, _full_contacts(c, tmpl))
+
+    def touching_nodes(st, nl):
+        pts = contact._listed_points(st, c.pairs, tmpl, contact._frames(st), nl.slot, nl.node)
+        phi, _ = contact.phi_lookup_linear(tmpl, pts["th"], pts["y"])
+        return int(np.sum(np.asarray(nl.good) & (np.asarray(phi) < 0)))
+
+    # nodes came into contact that were not touching at the build
+    assert touching_nodes(s1, full.nodes) > touching_nodes(s, fphase(s, _full_contacts(c, tmpl)).nodes)
+    # the same nonzero terms in the same order: float64 round-off of the sums (1e-12)
+    for f in ("f_el", "delta", "torque_i", "energy"):
+        a, b = np.asarray(getattr(moved, f)), np.asarray(getattr(full, f))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max(), err_msg=f)
+    # the check can fail: a cut at a tenth of L·skin misses nodes that touch after the move
+    small = contact.fresh_node_list(s, c.pairs, tmpl, 0.0, None, skin, c.block_capacity,
+                                    c.cover_capacity, c.node_capacity, 0.1 * lip)
+    missed = nphase(s1, c.replace(nodes=small))
+    assert np.abs(np.asarray(missed.f_el) - np.asarray(full.f_el)).max() > 1e-3 * np.abs(
+        np.asarray(full.f_el)).max()
 
 
 @pytest.mark.parametrize("make", [lambda: ellipse(3 * R, R, n_nodes=96),
