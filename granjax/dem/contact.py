@@ -14,12 +14,13 @@ node of A is mapped into B's body frame and looked up in Φ_B, and vice versa.
 Nodes that cannot touch the partner (farther from its centroid than its
 bounding radius or outside its cover spheres, + a softplus margin) are culled
 first by cheap arithmetic, and the survivors are compacted (`_compact_rows`,
-order preserved, into ``node_capacity`` slots) before the gather-heavy
-interpolation, which reads one 2^d (or 4^d for the C¹ interpolant) block of the
-template grids per node (one row of a `corner_table` when that is cheap).
-The survivors, culled with an extra margin, are kept as a `NodeList` and reused
-at later steps until some grain has moved or turned a body point by half that
-margin; the narrow phase rebuilds the list itself when it is stale.
+order preserved, into ``cover_capacity`` slots); of those, the nodes whose
+partner level set is below the margin + L·skin (`lookup_lipschitz`) are
+compacted into the ``node_capacity`` slots of a `NodeList`, which later steps
+reuse until some grain has moved or turned a body point by half the skin (the
+narrow phase rebuilds the list itself when it is stale). Each step interpolates
+at the listed nodes only, reading one 2^d (or 4^d for the C¹ interpolant) block
+of the template grids per node (one row of a `corner_table` when that is cheap).
 A node with Φ_B < 0 penetrates by pen = −Φ_B and pushes A along ∇Φ_B (the
 exact gradient of the interpolant, so the node law is conservative: force =
 −∂E/∂x with E = ½ k_n pen² w). Node law: each direction contributes ½ of the
@@ -1133,13 +1134,14 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     in ``shift``): both directions' transforms, the contact points (near x_i) and the
     torque arms of j use it.
 
-    Culling in two stages (cheap arithmetic in the query's body frame, before any lookup):
-    blocks of B consecutive nodes (`_node_blocks`) whose bounding sphere cannot reach the
-    host are dropped and the rest compacted into ``block_capacity`` slots; their nodes are
-    tested one by one (inside the host's bounding sphere and, with a `solid_cover`, one of
-    its cover spheres) and compacted into ``node_capacity`` slots. A node that passes the
-    node test is in a block that passes the block test (triangle inequality), so the
-    survivors — and their order — are exactly those of a node-by-node test.
+    Culling in three stages (`build_node_list`): blocks of B consecutive nodes
+    (`_node_blocks`) whose bounding sphere cannot reach the host are dropped and the rest
+    compacted into ``block_capacity`` slots; their nodes are tested one by one (inside the
+    host's bounding sphere and, with a `solid_cover`, one of its cover spheres) and
+    compacted into ``cover_capacity`` slots; a linear lookup of the host's level set at
+    those keeps the nodes below margin + L·skin in ``node_capacity`` slots. A node that
+    passes the node test is in a block that passes the block test (triangle inequality),
+    so the survivors — and their order — are exactly those of a node-by-node test.
 
     The survivors are kept in ``contacts.nodes`` (a `NodeList` culled with an extra
     margin, its skin) and reused while no grain has moved far; the culling runs only
