@@ -119,6 +119,44 @@ class NodeList:
 
 
 @struct.dataclass
+class WallList:
+    """The wall phase's listed (grain, wall, node) triples, kept between steps (a node-level
+    Verlet list for the walls, like `NodeList`).
+
+    Built by `build_wall_list`: the (grain, wall, node block) triples within reach of a
+    wall (`_wall_reach`) are compacted into ``wall_capacity`` slots, and the nodes of those
+    blocks within margin + skin/2 of their wall into the list. Walls' signed distances are
+    1-Lipschitz and a node moves by less than skin/2 until the list goes stale
+    (`wall_list_stale`: the `node_list_stale` criterion, or a wall changed), so no node left
+    out can touch its wall before then. The wall phase rebuilds it itself (a `lax.cond`).
+    """
+
+    row: jnp.ndarray
+    """[C] int32 (grain, wall) row g·W + w of each listed node, sorted; padding N·W."""
+    node: jnp.ndarray
+    """[C] int32 index of the node in its grain's template."""
+    good: jnp.ndarray
+    """[C] bool: a listed node (False: padding)."""
+    x_ref: jnp.ndarray
+    """[N, d] positions at the build, m."""
+    q_ref: jnp.ndarray
+    """[N] angles (2D) or [N, 4] quaternions (3D) at the build."""
+    active_ref: jnp.ndarray
+    """[N] bool active flags at the build."""
+    walls_ref: Any
+    """the `Walls` at the build (a changed wall makes the list stale)."""
+    valid: jnp.ndarray
+    """[] bool: False forces a rebuild."""
+    count: jnp.ndarray
+    """[] int32 nodes listed at the build (> C: overflow)."""
+    n_triples: jnp.ndarray
+    """[] int32 (grain, wall, block) triples within reach at the build (> wall_capacity: overflow)."""
+    skin: jnp.ndarray
+    """[] extra culling margin, m (a node may move skin/2)."""
+
+
+
+@struct.dataclass
 class Contacts:
     """Candidate pairs with tangential history and overflow bookkeeping (a pytree)."""
 
@@ -151,6 +189,11 @@ class Contacts:
     n_cover_needed: Any = None
     """[] int32 largest number of nodes that passed the cover test at a node-list build
     since the pair-list build (> cover_capacity: overflow); None counts as 0."""
+    wall_nodes: Any = None
+    """`WallList` of the wall phase (None: culled afresh at every evaluation)."""
+    n_wall_nodes_needed: Any = None
+    """[] int32 largest number of listed wall nodes seen since the build (>
+    wall_node_capacity: overflow); None counts as 0."""
     node_capacity: int = struct.field(pytree_node=False, default=1024)
     """size of the node list: the nodes the narrow phase looks up at every step."""
     cover_capacity: int = struct.field(pytree_node=False, default=1024)
@@ -158,7 +201,9 @@ class Contacts:
     block_capacity: int = struct.field(pytree_node=False, default=256)
     """size of the compacted node-block buffer of the narrow phase (its first culling stage)."""
     wall_capacity: int = struct.field(pytree_node=False, default=64)
-    """size of the compacted (grain, wall, node block) buffer of the wall phase."""
+    """size of the compacted (grain, wall, node block) buffer of the wall phase (its builds)."""
+    wall_node_capacity: int = struct.field(pytree_node=False, default=0)
+    """size of the wall phase's node list (0: ``wall_capacity`` × the block size)."""
 
     @property
     def capacity(self) -> int:
@@ -172,6 +217,8 @@ class Contacts:
             over = over | (self.n_blocks_needed > self.block_capacity)
         if self.n_cover_needed is not None:
             over = over | (self.n_cover_needed > self.cover_capacity)
+        if self.n_wall_nodes_needed is not None:
+            over = over | (self.n_wall_nodes_needed > self.wall_node_capacity)
         return over
 
 
@@ -493,7 +540,8 @@ class BroadPhase:
     def __init__(self, templates, *, skin: float, capacity: int | None = None,
                  node_capacity: int | None = None, wall_capacity: int | None = None,
                  block_capacity: int | None = None, domain=None, verbose: bool = True,
-                 node_skin: float | None = None, cover_capacity: int | None = None):
+                 node_skin: float | None = None, cover_capacity: int | None = None,
+                 wall_node_capacity: int | None = None):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
         if node_skin is not None and not node_skin >= 0:
@@ -511,11 +559,12 @@ class BroadPhase:
         self.cover_capacity = cover_capacity
         self.block_capacity = block_capacity
         self.wall_capacity = wall_capacity
+        self.wall_node_capacity = wall_node_capacity
         # Buffers the user did not size are sized here for the dense state a run heads for
         # (see `build` and `grow`); user-given sizes are kept and grown only on overflow.
         self.auto = {"pairs": capacity is None, "nodes": node_capacity is None,
                      "cover": cover_capacity is None, "blocks": block_capacity is None,
-                     "walls": wall_capacity is None}
+                     "walls": wall_capacity is None, "wall_nodes": wall_node_capacity is None}
         self._lip = {}  # Lipschitz bound of the lookup per contact margin (`lookup_lipschitz`)
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.radius)))
@@ -535,6 +584,7 @@ class BroadPhase:
         self._count_walls = jax.jit(count_wall_candidates)
         self._node_list = jax.jit(fresh_node_list, static_argnames=(
             "block_capacity", "cover_capacity", "node_capacity"))
+        self._wall_list = jax.jit(fresh_wall_list, static_argnames=("capacity", "node_capacity"))
 
     def _set_period(self, params, dim: int):
         """Adopt ``params.period`` / ``origin`` (validated against the cutoff); a change reallocates."""
@@ -695,24 +745,46 @@ class BroadPhase:
             # with room to grow
             cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
             self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
+        wcap = int(min(self.wall_capacity, max(n_wall_slots, 1)))
+        wall_nodes, n_wall_nodes = None, None
+        if w:
+            most = wcap * NODE_BLOCK[d]  # every node of every triple: cannot overflow
+            wbuild = functools.partial(self._wall_list, state, self.templates, params.walls,
+                                       margin, self.node_skin, capacity=wcap)
+            wall_nodes = wbuild(node_capacity=most)  # cut to length below (as the node list)
+            if self.wall_node_capacity is None:
+                # room for 1.5 × the nodes within reach now, and at least 2 per triple slot
+                # (a settling run's wall contacts deepen and spread; measured on YADE's dense
+                # 2:1 ellipsoids: 1.2 listed nodes per triple within reach)
+                k = min(max(int(math.ceil(1.5 * int(wall_nodes.count))) + 64, 2 * wcap), most)
+                self.wall_node_capacity = k
+            k = int(self.wall_node_capacity)
+            if k <= most:
+                wall_nodes = wall_nodes.replace(row=wall_nodes.row[:k], node=wall_nodes.node[:k],
+                                                good=wall_nodes.good[:k])
+            else:
+                wall_nodes = wbuild(node_capacity=k)
+            n_wall_nodes = wall_nodes.count
         shift = None if period is None else pair_shift(state.x, pairs, period)
         build = functools.partial(self._node_list, state, pairs, self.templates, margin, shift,
                                   self.node_skin, block_capacity=int(self.block_capacity),
                                   cover_capacity=int(self.cover_capacity), lip=lip)
+        # Built as long as the cover buffer (it cannot overflow) and cut to node_capacity:
+        # its first slots are the list of any shorter length (compacted in order), and the
+        # builder compiles once per cover capacity, not once per list length as well.
+        nodes = build(node_capacity=int(self.cover_capacity))
         if self.node_capacity is None:
-            # the list as long as the cover buffer cannot overflow; its first slots are the
-            # list of any shorter length (compacted in order), so it is cut, not rebuilt
-            nodes = build(node_capacity=int(self.cover_capacity))
             cnt = int(nodes.count)
             listed_per_block = (cnt / int(nodes.n_blocks)
                                 if int(nodes.n_blocks) >= 0.1 * self.block_capacity else 0.0)
             self.node_capacity = min(max(int(math.ceil(1.5 * cnt)) + 64, 128,
                                          int(math.ceil(listed_per_block * self.block_capacity))),
                                      int(self.cover_capacity))
-            k = self.node_capacity
+        k = int(self.node_capacity)
+        if k <= int(self.cover_capacity):
             nodes = nodes.replace(slot=nodes.slot[:k], node=nodes.node[:k], good=nodes.good[:k])
-        else:
-            nodes = build(node_capacity=int(self.node_capacity))
+        else:  # a user-given list longer than the cover buffer
+            nodes = build(node_capacity=k)
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
                         skin=jnp.asarray(self.skin, state.x.dtype),
                         n_pairs_needed=needed.astype(jnp.int32),
@@ -720,11 +792,14 @@ class BroadPhase:
                         n_walls_needed=jnp.zeros((), jnp.int32),
                         bond=None if old is None else old.bond,
                         n_blocks_needed=nodes.n_blocks, nodes=nodes,
-                        n_cover_needed=nodes.n_cover,
+                        n_cover_needed=nodes.n_cover, wall_nodes=wall_nodes,
+                        n_wall_nodes_needed=(jnp.zeros((), jnp.int32) if n_wall_nodes is None
+                                             else n_wall_nodes),
+                        wall_node_capacity=int(self.wall_node_capacity or 0),
                         node_capacity=int(self.node_capacity),
                         cover_capacity=int(self.cover_capacity),
                         block_capacity=int(self.block_capacity),
-                        wall_capacity=int(min(self.wall_capacity, max(n_wall_slots, 1))))
+                        wall_capacity=wcap)
 
     def device_carry(self):
         """(jax-md neighbour list, cell-box lower corner, upper corner): the chunk's rebuild state."""
@@ -763,7 +838,7 @@ class BroadPhase:
                 setattr(self, attr, int(math.ceil(factor * getattr(self, attr))))
 
     def grow(self, n_nodes: int, n_blocks: int | None, n_walls: int,
-             n_cover: int | None = None) -> bool:
+             n_cover: int | None = None, n_wall_nodes: int | None = None) -> bool:
         """Grow the node / cover / block / wall buffers that the needs of a chunk overflow;
         True if any.
 
@@ -773,17 +848,21 @@ class BroadPhase:
         at least doubles, and an automatic buffer filled over ¾ grows along with any other
         (one recompile instead of two).
         """
-        need = {"nodes": int(n_nodes), "cover": None if n_cover is None else int(n_cover),
-                "blocks": None if n_blocks is None else int(n_blocks), "walls": int(n_walls)}
+        opt = lambda v: None if v is None else int(v)
+        need = {"nodes": int(n_nodes), "cover": opt(n_cover), "blocks": opt(n_blocks),
+                "walls": int(n_walls), "wall_nodes": opt(n_wall_nodes)}
+        if self.wall_node_capacity is None:
+            need["wall_nodes"] = None  # (no walls: no wall list)
         attr = {"nodes": "node_capacity", "cover": "cover_capacity", "blocks": "block_capacity",
-                "walls": "wall_capacity"}
+                "walls": "wall_capacity", "wall_nodes": "wall_node_capacity"}
         what = {"nodes": "narrow-phase node list overflow: {} nodes needed",
                 "cover": "narrow-phase cover buffer overflow: {} nodes passed the cover test",
                 "blocks": "narrow-phase block buffer overflow: {} node blocks needed",
                 "walls": "wall-phase buffer overflow: {} (grain, wall, node block) triples "
-                         "within reach"}
-        pad = {"nodes": 64, "cover": 64, "blocks": 16, "walls": 16}
-        kinds = ("blocks", "cover", "nodes", "walls")
+                         "within reach",
+                "wall_nodes": "wall-phase node list overflow: {} nodes needed"}
+        pad = {"nodes": 64, "cover": 64, "blocks": 16, "walls": 16, "wall_nodes": 64}
+        kinds = ("blocks", "cover", "nodes", "walls", "wall_nodes")
         over = [k for k in kinds if need[k] is not None and need[k] > getattr(self, attr[k])]
         if not over:
             return False
@@ -792,7 +871,7 @@ class BroadPhase:
         for k in over + full:
             old = getattr(self, attr[k])
             new = int(math.ceil(1.5 * need[k])) + pad[k]
-            if self.auto[k] and k == "walls":
+            if self.auto[k] and k in ("walls", "wall_nodes"):
                 new = max(new, 2 * old)
             if self.auto[k] and k in ("nodes", "cover") and need["blocks"]:
                 blocks = max(self.block_capacity,
@@ -804,8 +883,6 @@ class BroadPhase:
                       f"reallocating with capacity {new}")
             self.reallocations.append((k, old, new))
             setattr(self, attr[k], new)
-        if self.auto["nodes"] and self.node_capacity > self.cover_capacity:
-            self.node_capacity = self.cover_capacity  # the list never holds more than the cover
         return True
 
 
@@ -1316,89 +1393,137 @@ def count_wall_candidates(state, templates, walls, margin):
     return jnp.sum(_wall_reach(state, templates, walls, margin)).astype(jnp.int32)
 
 
-def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
+def build_wall_list(state, templates, walls, margin, skin, capacity: int, node_capacity: int):
+    """(row, node, good, n_triples, count) of the wall phase's node list (see `WallList`)."""
+    n, d = state.x.shape
+    nw = walls.n_walls
+    within = _wall_reach(state, templates, walls, margin + 0.5 * skin)  # [N, W, K]
+    kb = within.shape[2]
+    n_triples = jnp.sum(within).astype(jnp.int32)
+    cap = max(min(int(capacity), n * nw * kb), 1)
+    trow, bk, tgood = _compact_rows(within.reshape(n * nw, kb), cap)  # trow = g·W + w
+    nb, mb, _, _ = _node_blocks(templates)
+    gi = trow // nw
+    tg = state.template[gi]
+    frames = jax.lax.stop_gradient(_frames(state))
+    x = jax.lax.stop_gradient(state.x)
+    xw = x[gi][:, None, :] + _rotate(frames[gi][:, None], nb[tg, bk])  # [cap, B, d]
+    wall_k = jax.tree_util.tree_map(lambda a: a[trow % nw], walls)
+    s, _ = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
+                    )(wall_k, xw)  # [cap, B]
+    keep = mb[tg, bk] & tgood[:, None] & (jax.lax.stop_gradient(s) < margin + 0.5 * skin)
+    count = jnp.sum(keep).astype(jnp.int32)
+    slot, col, good = _compact_rows(keep, node_capacity)
+    bsz = nb.shape[2]
+    node = jnp.minimum(bk[slot] * bsz + col, templates.max_nodes - 1)
+    row = jnp.where(good, trow[slot], n * nw)
+    return row, node, good, n_triples, count
+
+
+def fresh_wall_list(state, templates, walls, margin, skin, capacity: int,
+                    node_capacity: int) -> WallList:
+    """A `WallList` built at ``state`` with culling margin ``margin`` + ``skin``/2."""
+    skin = jnp.asarray(skin, state.x.dtype)
+    row, node, good, n_triples, count = build_wall_list(state, templates, walls, margin, skin,
+                                                        capacity, node_capacity)
+    return WallList(row=row, node=node, good=good, x_ref=jax.lax.stop_gradient(state.x),
+                    q_ref=jax.lax.stop_gradient(state.orientation), active_ref=state.active,
+                    walls_ref=walls, valid=jnp.ones((), bool), count=count,
+                    n_triples=n_triples, skin=skin)
+
+
+def wall_list_stale(state, wl: WallList, templates, walls):
+    """[] bool: ``wl`` cannot be trusted at ``state`` with ``walls`` (see `WallList`)."""
+    changed = jnp.zeros((), bool)
+    for a, b in zip(jax.tree_util.tree_leaves(walls), jax.tree_util.tree_leaves(wl.walls_ref)):
+        changed = changed | jnp.any(a != b)
+    return node_list_stale(state, wl, templates) | changed
+
+
+
+def wall_phase(state, templates, params, capacity: int, node_capacity: int | None = None,
+               wall_list: WallList | None = None) -> PairGeometry:
     """Elastic normal contact of every grain with every wall, [N, W] (same traction law).
 
-    Only the node blocks that can reach a wall (`_wall_reach`: [N, W, K] triples of grain,
-    wall and block of B consecutive nodes) are evaluated: they are compacted into a buffer of
-    ``capacity`` triples (order preserved: grain, wall, block), their nodes tested against
-    their wall, and the per-(grain, wall) results reduced by sorted segment sums (zeros for
-    pairs out of reach). ``n_nodes`` holds the number of triples within reach (>
-    ``capacity``: overflow, handled by the driver like the node buffer).
+    The nodes evaluated are those of a `WallList` (``wall_list``, rebuilt here inside a
+    `lax.cond` when it is stale; None: culled afresh with no skin): the node blocks that
+    can reach a wall (`_wall_reach`) compacted into ``capacity`` (grain, wall, block)
+    triples, and their nodes within the skin of their wall into ``node_capacity`` slots.
+    Results are reduced per (grain, wall) by sorted segment sums (zeros for pairs out of
+    reach). ``n_nodes`` / ``n_blocks`` hold the triples / nodes needed at the build (>
+    capacity: overflow, handled by the driver), ``nodes`` the list used.
     """
     wl = params.walls
     n, d = state.x.shape
     nw = wl.n_walls
     margin = SOFT_MARGIN * params.smooth_eps
-    within = _wall_reach(state, templates, wl, margin)  # [N, W, K]
-    kb = within.shape[2]
-    total = n * nw * kb
-    needed = jnp.sum(within).astype(jnp.int32)
-    cap = max(min(int(capacity), total), 1)
-    sel = jnp.nonzero(within.reshape(-1), size=cap, fill_value=total)[0]
-    good = sel < total
-    selc = jnp.minimum(sel, total - 1)
-    pair = selc // kb  # (grain, wall) index g·W + w, sorted
-    gi = pair // nw
-    wi = pair % nw
-    bk = selc % kb
-    nb, mb, _, _ = _node_blocks(templates)
-    bsz = nb.shape[2]
-    m = templates.max_nodes
-    node = jnp.minimum(bk[:, None] * bsz + jnp.arange(bsz)[None, :], m - 1)  # [K', B]
+    kb = -(-templates.max_nodes // NODE_BLOCK[d])
+    if node_capacity is None:
+        node_capacity = capacity * NODE_BLOCK[d]
+    cap = max(int(node_capacity), 1)
+    lst = wall_list
+    if lst is None or lst.row.shape[0] != cap:
+        skin = 0.0 if lst is None else lst.skin
+        lst = fresh_wall_list(state, templates, wl, margin, skin, capacity, cap)
+    else:
+        lst = jax.lax.cond(wall_list_stale(state, lst, templates, wl),
+                           lambda old: fresh_wall_list(state, templates, wl, margin, old.skin,
+                                                       capacity, cap),
+                           lambda old: old, lst)
+    row, node, good = lst.row, lst.node, lst.good
+    rowc = jnp.minimum(row, n * nw - 1)
+    gi = rowc // nw
+    wi = rowc % nw
     tg = state.template[gi]
-    nodes = templates.nodes[tg[:, None], node]  # [K', B, d] (gradients flow to the nodes)
-    weight = templates.node_weight[tg[:, None], node]
-    nmask = mb[tg, bk] & good[:, None]
+    p_s = templates.nodes[0][node] if templates.n_templates == 1 else templates.nodes[tg, node]
+    weight = (templates.node_weight[0][node] if templates.n_templates == 1
+              else templates.node_weight[tg, node])
     frames = _frames(state)
-    xg = state.x[gi]
-    rw = _rotate(frames[gi][:, None], nodes)  # [K', B, d] about the grain's centre
-    xw = xg[:, None, :] + rw
+    rw = _rotate(frames[gi], p_s)  # [C, d] about the grain's centre
+    xw = state.x[gi] + rw
     wall_k = jax.tree_util.tree_map(lambda a: a[wi], wl)
-    s, nrm = jax.vmap(lambda wall, pts: jax.vmap(lambda p: walls_mod.signed_distance(wall, p))(pts)
-                      )(wall_k, xw)  # [K', B], [K', B, d]
-    ok = nmask
-    pen = jnp.where(ok, laws.penetration(s, params.smooth_eps), 0.0)
+    s, nrm = jax.vmap(walls_mod.signed_distance)(wall_k, xw)  # [C], [C, d]
+    pen = jnp.where(good, laws.penetration(s, params.smooth_eps), 0.0)
     npair = n * nw
-    row = jnp.where(good, pair, npair)  # padding → an extra segment that is dropped
     seg = lambda v: jax.ops.segment_sum(v, row, num_segments=npair + 1,
                                         indices_are_sorted=True)[:npair]
     if params.law == "node":
         t, dtdp, e_dens = laws.traction(pen, params.k_n, params.hertz_exponent)
-        wgt = jnp.where(ok, weight, 0.0)
+        wgt = jnp.where(good, weight, 0.0)
         on = (jax.nn.sigmoid(-s / params.smooth_eps) if params.smooth_eps > 0
               else (pen > 0).astype(pen.dtype))
-        f = (t * wgt)[..., None] * nrm
-        arm = rw + 0.5 * pen[..., None] * nrm  # contact point − grain centre
-        fabs = laws.safe_sqrt(jnp.sum(f * f, -1))
-        tq = cross(arm, f).sum(1)  # [K'] in 2D, [K', 3] in 3D
-        # one segment sum of every column (one pass over the sorted triples)
-        cols = seg(jnp.concatenate([f.sum(1), fabs.sum(1)[:, None],
-                                    (fabs[..., None] * arm).sum(1), tq.reshape(cap, -1),
-                                    (dtdp * on * wgt).sum(1)[:, None],
-                                    (e_dens * wgt).sum(1)[:, None]], 1))
+        tw = t * wgt
+        f = [tw * nrm[:, a] for a in range(d)]
+        arm = [rw[:, a] + 0.5 * pen * nrm[:, a] for a in range(d)]  # contact point − centre
+        fabs = tw * laws.safe_sqrt(sum(nrm[:, a] * nrm[:, a] for a in range(d)))
+        if d == 2:
+            tq = [arm[0] * f[1] - arm[1] * f[0]]
+        else:
+            tq = [arm[(a + 1) % 3] * f[(a + 2) % 3] - arm[(a + 2) % 3] * f[(a + 1) % 3]
+                  for a in range(3)]
+        # one segment sum of every per-node column (one pass over the sorted list)
+        cols = seg(jnp.stack(f + [fabs] + [fabs * a for a in arm] + tq
+                             + [dtdp * on * wgt, e_dens * wgt], 1))
         f_el, fsum = cols[:, :d], cols[:, d]
         xgw = jnp.repeat(state.x, nw, axis=0)  # the grain of each (grain, wall) row
         point = jnp.where((fsum > 0)[:, None], xgw + cols[:, d + 1:2 * d + 1]
                           / jnp.where(fsum > 0, fsum, 1.0)[:, None], 0.0)
-        ti = cols[:, 2 * d + 1:-2].reshape((npair,) + tq.shape[1:])
+        ti = cols[:, 2 * d + 1:-2]
+        ti = ti[:, 0] if d == 2 else ti
         k_eff, energy = cols[:, -2], cols[:, -1]
-        delta = jax.ops.segment_max(pen.max(1), row, num_segments=npair + 1,
+        delta = jax.ops.segment_max(pen, row, num_segments=npair + 1,
                                     indices_are_sorted=True)[:npair]
         delta = jnp.maximum(delta, 0.0)
-    else:  # point law: the deepest node over all the pair's blocks (the first one on ties)
-        kk = jnp.argmax(pen, axis=1)  # [K']
-        dblk = jnp.take_along_axis(pen, kk[:, None], 1)[:, 0]
-        nk = jnp.take_along_axis(nrm, kk[:, None, None], 1)[:, 0, :]
-        xk = jnp.take_along_axis(xw, kk[:, None, None], 1)[:, 0, :]
-        dmax = jax.ops.segment_max(dblk, row, num_segments=npair + 1, indices_are_sorted=True)
+    else:  # point law: the deepest node of the (grain, wall) pair (the first one on ties)
+        dmax = jax.ops.segment_max(pen, row, num_segments=npair + 1, indices_are_sorted=True)
         idx = jnp.arange(cap)
-        first = jax.ops.segment_min(jnp.where(good & (dblk >= dmax[row]), idx, cap), row,
+        first = jax.ops.segment_min(jnp.where(good & (pen >= dmax[row]), idx, cap), row,
                                     num_segments=npair + 1, indices_are_sorted=True)[:npair]
-        has = first < cap
+        # (a listed pair that does not touch gets zeros, whatever the list's skin)
+        has = (first < cap) & (dmax[:npair] > 0)
         fc = jnp.minimum(first, cap - 1)
-        delta = jnp.where(has, jnp.maximum(dmax[:npair], 0.0), 0.0)
-        nk, xk = nk[fc], xk[fc]
+        delta = jnp.where(has, dmax[:npair], 0.0)
+        nk, xk = nrm[fc], xw[fc]
         f_el = jnp.where(has[:, None], params.k_n * delta[:, None] * nk, 0.0)
         point = jnp.where(has[:, None], xk + 0.5 * delta[:, None] * nk, 0.0)
         ti = cross(point - jnp.repeat(state.x, nw, axis=0), f_el)
@@ -1408,4 +1533,4 @@ def wall_phase(state, templates, params, capacity: int) -> PairGeometry:
     ti = back(ti)
     return PairGeometry(f_el=back(f_el), k_eff=back(k_eff), delta=back(delta), point=back(point),
                         torque_i=ti, torque_j=jnp.zeros_like(ti), energy=back(energy),
-                        n_nodes=needed)
+                        n_nodes=lst.n_triples, n_blocks=lst.count, nodes=lst)

@@ -53,6 +53,7 @@ class RunInfo:
     cover_capacity: int = 0
     block_capacity: int = 0
     wall_capacity: int = 0
+    wall_node_capacity: int = 0
     reallocations: list = field(default_factory=list)
     wall_time_s: float = 0.0
     broad_phase: BroadPhase | None = None
@@ -170,12 +171,14 @@ def check_inputs(state: State, templates, params: Params, *, check_dt: bool = Tr
 
 
 def _grow_buffers(broad_phase: BroadPhase, n_nodes, n_walls, n_blocks=None,
-                  n_cover=None) -> bool:
-    """Grow the narrow-phase node list / block / cover and wall-pair buffers that ``n_nodes``
-    / ``n_blocks`` / ``n_cover`` / ``n_walls`` overflow (`BroadPhase.grow`)."""
+                  n_cover=None, n_wall_nodes=None) -> bool:
+    """Grow the narrow-phase node list / block / cover and wall-phase triple / node buffers
+    that ``n_nodes`` / ``n_blocks`` / ``n_cover`` / ``n_walls`` / ``n_wall_nodes`` overflow
+    (`BroadPhase.grow`)."""
     _bound_compile_cache()  # checked every chunk: growths add programs for new shapes
     return broad_phase.grow(int(n_nodes), None if n_blocks is None else int(n_blocks),
-                            int(n_walls), None if n_cover is None else int(n_cover))
+                            int(n_walls), None if n_cover is None else int(n_cover),
+                            None if n_wall_nodes is None else int(n_wall_nodes))
 
 
 def check_overlaps(state: State, cf, templates, tol: float):
@@ -208,7 +211,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         check_overlap: bool = True, capacity: int | None = None,
         node_capacity: int | None = None, wall_capacity: int | None = None,
         block_capacity: int | None = None, cover_capacity: int | None = None,
-        verbose: bool = True):
+        wall_node_capacity: int | None = None, verbose: bool = True):
     """Run to rest and/or for ``n_steps`` steps; returns (state, contacts, RunInfo).
 
     Args:
@@ -220,8 +223,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
       progress: called after each chunk with a dict (steps, ke, unbalanced, rebuilds).
       check_dt / allow_unstable_dt: error (or warn) if dt exceeds `critical_dt`.
       overlap_tol: allowed initial overlap / radius. capacity, node_capacity,
-      cover_capacity, block_capacity, wall_capacity: initial buffer sizes (default: sized
-      from the first build).
+      cover_capacity, block_capacity, wall_capacity, wall_node_capacity: initial buffer
+      sizes (default: sized from the first build).
     """
     t0 = time.perf_counter()
     _bound_compile_cache()
@@ -238,12 +241,12 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         broad_phase = BroadPhase(templates, skin=skin, capacity=capacity,
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
                                  block_capacity=block_capacity,
-                                 cover_capacity=cover_capacity, verbose=verbose)
+                                 cover_capacity=cover_capacity,
+                                 wall_node_capacity=wall_node_capacity, verbose=verbose)
     contacts = broad_phase.build(state, params, old=contacts)
     while True:  # the first evaluation must fit the buffers too (forces, overlap check)
-        s0, _, cf, (n_nodes, n_walls, n_blocks, n_cover) = _evaluate_jit(state, contacts,
-                                                                          templates, params)
-        if not _grow_buffers(broad_phase, n_nodes, n_walls, n_blocks, n_cover):
+        s0, _, cf, needed = _evaluate_jit(state, contacts, templates, params)
+        if not _grow_buffers(broad_phase, *needed):
             break
         contacts = broad_phase.build(state, params, old=contacts)
     state = s0
@@ -260,7 +263,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
                                                     broad_phase.device_carry(), n=chunk)
         if _grow_buffers(broad_phase, c1.n_nodes_needed, c1.n_walls_needed,
-                         c1.n_blocks_needed, c1.n_cover_needed):
+                         c1.n_blocks_needed, c1.n_cover_needed, c1.n_wall_nodes_needed):
             # redo the chunk from its start state with the larger buffers
             contacts = broad_phase.build(state, params, old=contacts)
             info.redone_chunks += 1
@@ -302,6 +305,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     info.cover_capacity = contacts.cover_capacity
     info.block_capacity = contacts.block_capacity
     info.wall_capacity = contacts.wall_capacity
+    info.wall_node_capacity = contacts.wall_node_capacity
     info.reallocations = list(broad_phase.reallocations)
     info.wall_time_s = time.perf_counter() - t0
     return state, contacts, info

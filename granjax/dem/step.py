@@ -105,7 +105,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     # grain–wall
     nw = params.walls.n_walls
     if nw > 0:
-        wg = wall_phase(state, templates, params, contacts.wall_capacity)
+        wg = wall_phase(state, templates, params, contacts.wall_capacity,
+                        contacts.wall_node_capacity or None, contacts.wall_nodes)
         vw = state.v[:, None, :] + omega_cross(
             w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
         m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
@@ -117,14 +118,15 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         torque = torque + t_w.sum(1)
         fn_grain = fn_grain + fnw.sum(1)
         e_wall = wg.energy.sum()
-        n_walls = wg.n_nodes
+        n_walls, n_wall_nodes, wall_nodes = wg.n_nodes, wg.n_blocks, wg.nodes
     else:
         wg = None
         f_w = jnp.zeros((n, 0, d), state.x.dtype)
         fnw = jnp.zeros((n, 0), state.x.dtype)
         wft = contacts.wall_ft
         e_wall = 0.0
-        n_walls = jnp.zeros((), jnp.int32)
+        n_walls = n_wall_nodes = jnp.zeros((), jnp.int32)
+        wall_nodes = contacts.wall_nodes
 
     # body forces and damping
     force = force + m[:, None] * params.gravity + state.f_ext
@@ -144,7 +146,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
         elastic_energy=g.energy.sum() + e_wall, shift=g.shift)
-    return force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks, g.n_cover), g.nodes, out
+    return (force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks, g.n_cover, n_wall_nodes),
+            (g.nodes, wall_nodes), out)
 
 
 # The public evaluations are compiled (one program per shape): called op by op, as
@@ -184,7 +187,7 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    force, torque, ft, wft, (n_nodes, n_walls, n_blocks, n_cover), nodes, _ = _forces(
+    force, torque, ft, wft, (n_nodes, n_walls, n_blocks, n_cover, n_wn), (nodes, wnodes), _ = _forces(
         mid, contacts, templates, params, True)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
@@ -193,7 +196,10 @@ def step(state: State, contacts: Contacts, templates, params: Params):
     # displacement since the build is the true one even for a grain that crossed the cell.
     moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
     contacts = contacts.replace(
-        ft=ft, wall_ft=wft, nodes=nodes, n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
+        ft=ft, wall_ft=wft, nodes=nodes, wall_nodes=wnodes,
+        n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
+        n_wall_nodes_needed=(n_wn if contacts.n_wall_nodes_needed is None
+                             else jnp.maximum(contacts.n_wall_nodes_needed, n_wn)),
         n_walls_needed=jnp.maximum(contacts.n_walls_needed, n_walls),
         n_blocks_needed=(n_blocks if contacts.n_blocks_needed is None
                          else jnp.maximum(contacts.n_blocks_needed, n_blocks)),

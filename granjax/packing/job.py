@@ -141,6 +141,7 @@ def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
     flat["__wall_capacity"] = np.asarray(ck.wall_capacity)
     flat["__block_capacity"] = np.asarray(ck.block_capacity)
     flat["__cover_capacity"] = np.asarray(ck.cover_capacity)
+    flat["__wall_node_capacity"] = np.asarray(ck.wall_node_capacity)
     atomic_write(run.checkpoint_dir / f"seed{k}.npz", lambda f: np.savez(f, **flat))
 
 
@@ -158,12 +159,15 @@ def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheck
     wcap = int(flat.pop("__wall_capacity"))
     bcap = int(flat.pop("__block_capacity", 0)) or like.contacts.block_capacity
     ccap = int(flat.pop("__cover_capacity", 0)) or like.contacts.cover_capacity
+    wncap = int(flat.pop("__wall_node_capacity", 0)) or like.contacts.wall_node_capacity
     restored = serialization.from_state_dict(like, _unflatten(flat))
     restored = jax.tree_util.tree_map(jnp.asarray, restored)
     contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap,
-                                         block_capacity=bcap, cover_capacity=ccap)
+                                         block_capacity=bcap, cover_capacity=ccap,
+                                         wall_node_capacity=wncap)
     return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
                             wall_capacity=wcap, block_capacity=bcap, cover_capacity=ccap,
+                            wall_node_capacity=wncap,
                             steps=jnp.asarray(restored.steps))
 
 

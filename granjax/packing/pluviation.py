@@ -134,6 +134,7 @@ class PluviationCheckpoint:
     wall_capacity: int = struct.field(pytree_node=False, default=0)
     block_capacity: int = struct.field(pytree_node=False, default=0)
     cover_capacity: int = struct.field(pytree_node=False, default=0)
+    wall_node_capacity: int = struct.field(pytree_node=False, default=0)
 
 
 @dataclasses.dataclass
@@ -283,13 +284,13 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
         contacts, steps = None, 0
         # A settled packing has ~Z/2 + skin neighbours per grain (2D: ≤ 3 pairs,
-        # 3D: ≤ 7) and ~10–15 nodes per pair that pass the cover test (24 leaves room), of
-        # which the level-set test lists fewer; starting there avoids the
+        # 3D: ≤ 7) and ~10–15 nodes per pair that pass the cover test (24 leaves room); the
+        # level-set test lists as many for round grains (fewer for elongated ones, whose
+        # list is then longer than it needs to be); starting there avoids the
         # growth-and-recompile steps of the engine's loud overflow recovery.
         n = int(np.sum(counts))
         capacity = (3 if setup.dim == 2 else 8) * n + 16
-        cover_capacity = 24 * capacity
-        node_capacity = 12 * capacity
+        cover_capacity = node_capacity = 24 * capacity
         # node blocks within reach of a partner: ~3–4 per direction of a touching pair in 2D
         # (8-node blocks), ~6 in 3D (16-node blocks), fewer for pairs in the skin only
         block_capacity = (8 if setup.dim == 2 else 14) * capacity
@@ -301,11 +302,13 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         # and ~9 of a sphere lie within their own radius of the wall they rest on.
         wall_pairs = 1.5 * (per_wall ** (setup.dim - 1)) * (1 + 2 * (setup.dim - 1))
         wall_capacity = int((3 if setup.dim == 2 else 9) * wall_pairs) + 16
+        wall_node_capacity = None  # sized from the wall triples (BroadPhase)
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
         capacity, node_capacity = resume.capacity, resume.node_capacity
         cover_capacity = resume.cover_capacity or None
+        wall_node_capacity = resume.wall_node_capacity or None
         wall_capacity = resume.wall_capacity or None
         block_capacity = resume.block_capacity or None
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
@@ -318,7 +321,7 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
                                  node_capacity=node_capacity, wall_capacity=wall_capacity,
                                  block_capacity=block_capacity, cover_capacity=cover_capacity,
-                                 domain=(box[0], box[1]),
+                                 wall_node_capacity=wall_node_capacity, domain=(box[0], box[1]),
                                  verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
@@ -346,13 +349,15 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         wall_capacity = int(contacts.wall_capacity)
         block_capacity = int(contacts.block_capacity)
         cover_capacity = int(contacts.cover_capacity)
+        wall_node_capacity = int(contacts.wall_node_capacity) or None
         if on_checkpoint is not None:
             on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
                                                steps=jnp.asarray(steps), capacity=capacity,
                                                node_capacity=node_capacity,
                                                wall_capacity=wall_capacity,
                                                block_capacity=block_capacity,
-                                               cover_capacity=cover_capacity))
+                                               cover_capacity=cover_capacity,
+                                               wall_node_capacity=wall_node_capacity or 0))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).

@@ -259,6 +259,49 @@ def test_wall_phase_culling_keeps_every_contributing_node(rng):
                                        err_msg=name)
 
 
+def test_wall_list_keeps_every_node_that_can_touch_before_it_goes_stale(rng):
+    """The wall phase's node list (nodes within margin + skin/2 of their wall at the build)
+    is exact while no body point has moved by skin/2 and no wall has changed."""
+    tmpl = ellipsoid(2 * R, R, R, spacing=R / 5)
+    n = 6
+    x, ori = _cluster(3, n, rng, 4.5 * R)
+    from granjax.dem.integrate import rotation_matrix
+
+    low = np.array([np.min(np.asarray(rotation_matrix(jnp.asarray(q)) @ tmpl.nodes[0].T)[2])
+                    for q in ori])
+    # all grains hover 0.3 skin above the floor: none touches at the build
+    skin = 0.2 * R
+    x[:, 2] = -low + 0.3 * skin
+    box = walls.box([-3 * R, -3 * R, 0.0], [12 * R, 12 * R, 20 * R], open_top=True)
+    k = -(-tmpl.max_nodes // NODE_BLOCK[3])
+    cap = n * box.n_walls * k
+    p = dem.make_params(3, dt=1e-7, k_n=1e9, gravity=[0.0, 0.0, -9.81], walls=box)
+    s = dem.init_state(x, tmpl, orientation=ori)
+    wl = contact.fresh_wall_list(s, tmpl, box, 0.0, skin, cap, cap * NODE_BLOCK[3])
+    assert 0 < int(wl.count) < cap  # nodes near the floor listed, most nodes not
+    phase = jax.jit(contact.wall_phase, static_argnums=(3, 4))
+    assert float(np.max(np.asarray(phase(s, tmpl, p, cap, wl.row.shape[0], wl).delta))) == 0.0
+    # every grain drops by 0.45 skin: the lowest nodes now press 0.15 skin into the floor
+    s1 = s.replace(x=s.x - jnp.asarray([0.0, 0.0, 0.45 * skin]))
+    assert not bool(contact.wall_list_stale(s1, wl, tmpl, box))
+    moved = phase(s1, tmpl, p, cap, wl.row.shape[0], wl)
+    assert int(moved.nodes.count) == int(wl.count)  # the list was reused, not rebuilt
+    f, delta, energy = _wall_reference(s1, tmpl, p)
+    assert np.sum(delta > 0) == n
+    # float64 sums of the same nonzero terms (the reference sums in another order)
+    for name, a, b in (("f_el", moved.f_el, f), ("delta", moved.delta, delta),
+                       ("energy", moved.energy, energy)):
+        np.testing.assert_allclose(np.asarray(a), b, rtol=0, atol=1e-12 * np.abs(b).max(),
+                                   err_msg=name)
+    # the check can fail: a list built with a tenth of the skin misses the new contacts
+    thin = contact.fresh_wall_list(s, tmpl, box, 0.0, 0.1 * skin, cap, wl.row.shape[0])
+    missed = phase(s1, tmpl, p, cap, wl.row.shape[0], thin.replace(skin=wl.skin))
+    assert float(np.abs(np.asarray(missed.f_el) - f).max()) > 0.5 * np.abs(f).max()
+    # a wall that moved makes the list stale
+    raised = box.replace(point=box.point.at[0, 2].add(1e-3 * skin))
+    assert bool(contact.wall_list_stale(s, wl, tmpl, raised))
+
+
 def test_block_buffer_overflow_reallocates_and_matches(rng):
     tmpl = ellipse(2 * R, R, n_nodes=96)
     x, ori = _cluster(2, 9, rng, 2.6 * R)
