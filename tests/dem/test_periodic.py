@@ -365,7 +365,8 @@ def test_periodic_chunk_is_reused_across_rebuilds():
     s2, _, info2 = dem.run(s, tmpl, p, n_steps=2000, until_rest=False, chunk=1000,
                            capacity=info.capacity, node_capacity=info.node_capacity,
                            block_capacity=info.block_capacity, wall_capacity=info.wall_capacity,
-                           verbose=False)
+                           cover_capacity=info.cover_capacity,
+                           wall_node_capacity=info.wall_node_capacity or None, verbose=False)
     assert info2.rebuilds == info.rebuilds and not info2.reallocations
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # The chunks that overflowed were redone from their start state: bit-reproducible.

@@ -81,7 +81,8 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     mid = run_mod.TRACE_COUNT["chunk"]
     again = dict(chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
                  node_capacity=info.node_capacity, block_capacity=info.block_capacity,
-                 wall_capacity=info.wall_capacity, verbose=False)
+                 wall_capacity=info.wall_capacity, cover_capacity=info.cover_capacity,
+                 wall_node_capacity=info.wall_node_capacity or None, verbose=False)
     s_again = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # Every growth compiles new shapes, and on the CPU each program holds ~1,000 memory
