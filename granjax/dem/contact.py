@@ -760,8 +760,9 @@ class BroadPhase:
                 self.wall_node_capacity = k
             k = int(self.wall_node_capacity)
             if k <= most:
-                wall_nodes = wall_nodes.replace(row=wall_nodes.row[:k], node=wall_nodes.node[:k],
-                                                good=wall_nodes.good[:k])
+                wall_nodes = wall_nodes.replace(row=_cut(wall_nodes.row, k),
+                                                node=_cut(wall_nodes.node, k),
+                                                good=_cut(wall_nodes.good, k))
             else:
                 wall_nodes = wbuild(node_capacity=k)
             n_wall_nodes = wall_nodes.count
@@ -782,7 +783,8 @@ class BroadPhase:
                                      int(self.cover_capacity))
         k = int(self.node_capacity)
         if k <= int(self.cover_capacity):
-            nodes = nodes.replace(slot=nodes.slot[:k], node=nodes.node[:k], good=nodes.good[:k])
+            nodes = nodes.replace(slot=_cut(nodes.slot, k), node=_cut(nodes.node, k),
+                                  good=_cut(nodes.good, k))
         else:  # a user-given list longer than the cover buffer
             nodes = build(node_capacity=k)
         return Contacts(pairs=pairs, ft=ft, wall_ft=wall_ft, x_ref=state.x,
@@ -884,6 +886,13 @@ class BroadPhase:
             self.reallocations.append((k, old, new))
             setattr(self, attr[k], new)
         return True
+
+
+def _cut(a, k: int):
+    """The first k entries of a device array, cut on the host: an eager slice would compile
+    one small program per shape, and each compiled program holds ~1,000 memory maps on the
+    CPU (a long test session reached the kernel's limit)."""
+    return jnp.asarray(np.asarray(a)[:k])
 
 
 def wall_domain(walls):
