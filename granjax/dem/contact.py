@@ -1466,7 +1466,6 @@ def wall_phase(state, templates, params, capacity: int, node_capacity: int | Non
     n, d = state.x.shape
     nw = wl.n_walls
     margin = SOFT_MARGIN * params.smooth_eps
-    kb = -(-templates.max_nodes // NODE_BLOCK[d])
     if node_capacity is None:
         node_capacity = capacity * NODE_BLOCK[d]
     cap = max(int(node_capacity), 1)

@@ -70,8 +70,6 @@ def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
     c = bp.build(s, p)
     culled = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
     full_t = _unculled(tmpl)
-    total = c.capacity * 2 * tmpl.max_nodes
-    k = -(-tmpl.max_nodes // NODE_BLOCK[dim])
     c_full = _full_contacts(c, tmpl)
     full = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))(s, c_full)
     touching = np.asarray(full.delta) > 0
