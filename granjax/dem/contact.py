@@ -567,7 +567,7 @@ class BroadPhase:
                      "walls": wall_capacity is None, "wall_nodes": wall_node_capacity is None}
         self._lip = {}  # Lipschitz bound of the lookup per contact margin (`lookup_lipschitz`)
         self.verbose = verbose
-        self.r_max = float(np.max(np.asarray(templates.radius)))
+        self.r_max = float(np.max(np.asarray(templates.culling_radius)))
         self.cutoff = 2 * self.r_max + self.skin
         self._fns = None
         self._nbrs = None
@@ -689,7 +689,7 @@ class BroadPhase:
             self.domain = wall_domain(params.walls)
         self._set_period(params, state.dim)
         period = self.period
-        radius = self.templates.radius[state.template]
+        radius = self.templates.culling_radius[state.template]
         cand = self.candidates(state.x)
         cap = self.capacity
         if cap is None:
@@ -1015,7 +1015,7 @@ def _pair_frames(state, pairs, templates, frames, margin, shift=None):
     rel = jax.lax.stop_gradient(rel)
     fq = jax.lax.stop_gradient(frames[q])
     dvec = jnp.einsum("pkba,pkb->pka", fq, rel)  # [P, 2, d]
-    reach = jax.lax.stop_gradient(templates.radius[th]) + margin
+    reach = jax.lax.stop_gradient(templates.culling_radius[th]) + margin
     cover = None
     if templates.cover_center is not None:
         fh = jax.lax.stop_gradient(frames[hgr])
@@ -1176,7 +1176,7 @@ def node_list_stale(state, nodes: NodeList, templates):
     """[] bool: ``nodes`` cannot be trusted at ``state`` (see `NodeList`)."""
     x = jax.lax.stop_gradient(state.x)
     q = jax.lax.stop_gradient(state.orientation)
-    r = templates.radius[state.template]
+    r = templates.culling_radius[state.template]
     moved = (jnp.sqrt(_sq_dist(x, nodes.x_ref))
              + _rotation_chord(q, nodes.q_ref) * r)
     moved = jnp.max(jnp.where(state.active, moved, 0.0))

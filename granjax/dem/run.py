@@ -63,7 +63,7 @@ def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
     """Up to ``limit`` of ``n`` scanned steps; with ``rebuild`` = (nbrs, lo, hi) a stale list is
     rebuilt in place (`contact.device_rebuild`), otherwise stepping stops when it goes stale."""
     TRACE_COUNT["chunk"] += 1
-    radius = templates.radius[state.template]
+    radius = templates.culling_radius[state.template]
 
     def body(carry, _):
         s, c, nb, done, blocked, rebuilt = carry

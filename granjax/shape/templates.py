@@ -61,6 +61,16 @@ class GrainTemplates:
     None: the bounding sphere alone."""
     cover_radius: jnp.ndarray | None = None
     """[T, S] radii of the cover spheres (padding repeats a template's first sphere)."""
+    reach: jnp.ndarray | None = None
+    """[T] culling radius: an upper bound of |x| over the nodes and the *interpolated* solid
+    Φ < 0 (`solid_extent`), length; ≥ ``radius``, which the interpolated solid can pass
+    between nodes. The narrow phase culls with it. None: ``radius`` (no bound computed,
+    e.g. a template built under a JAX transformation)."""
+
+    @property
+    def culling_radius(self) -> jnp.ndarray:
+        """[T] the radius the broad and narrow phases cull with: ``reach``, else ``radius``."""
+        return self.radius if self.reach is None else self.reach
 
     @property
     def dim(self) -> int:
@@ -90,7 +100,7 @@ _FIELDS = (
     "phi", "origin", "spacing", "grid_shape", "nodes", "node_weight", "node_mask",
     "volume", "mass", "inertia", "radius", "density",
 )
-_COVER = ("cover_center", "cover_radius")
+_COVER = ("cover_center", "cover_radius", "reach")
 
 #: Nodes per block of the narrow phase's two-stage culling (`granjax.dem.contact`): consecutive
 #: runs of this many nodes are tested as one bounding sphere first. 2D nodes are ordered along
@@ -121,6 +131,98 @@ def block_order(nodes, block: int) -> np.ndarray:
     return np.concatenate(split(np.arange(nodes.shape[0])))
 
 
+def solid_extent(phi, origin, spacing: float, *, lower: float = 0.0, tol: float = 0.01,
+                 max_boxes: int = 400_000) -> float:
+    """An upper bound of |x| over the interpolated solid {Φ(x) < 0} (body frame, length).
+
+    The narrow phase culls a guest node farther than the host's bounding radius, so that
+    radius must reach the farthest point of the *interpolated* solid, which lies between the
+    surface nodes and can reach past the farthest node (the tip of an ellipsoid that no node
+    sits on). Branch and bound on the multilinear interpolant, box by box inside the grid
+    cells. In a box (local coordinates τ ∈ [0, 1]^d) Φ is multilinear again; written about
+    the box centre it is Φ_c + g·(τ − ½) + R(τ), where R collects the products of two or
+    more centred factors, |R| ≤ E := Σ_{|S|≥2} |β_S| 2^-|S| (β_S its coefficients). So the
+    box's solid lies in the polytope box ∩ {Φ_c + g·(τ − ½) ≤ E}, and no farther than the
+    polytope's farthest vertex (|x| is convex): a box corner inside the half-space or a
+    point where the plane cuts a box edge. A box with an empty polytope holds no solid. A
+    box corner with Φ < 0 is a solid point (a lower bound). Boxes whose bound exceeds the
+    lower bound by more than ``tol`` × h are halved (E shrinks as the box's size squared)
+    until none does, or until ``max_boxes`` (then their bounds are kept: still an upper
+    bound, only looser).
+
+    Args:
+      phi: [*G] Φ samples; origin: [d]; spacing: h.
+      lower: a known lower bound of the answer (e.g. the farthest node); the result is
+        max(lower, extent) to within + tol × h.
+      tol: slack of the bound in grid cells.
+    Returns:
+      the bound. If Φ < 0 on the grid boundary (the solid leaves the grid), the outside
+      continuation Φ = Φ_boundary + distance is bounded instead (loosely).
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    d = phi.ndim
+    h = float(spacing)
+    origin = np.asarray(origin, dtype=np.float64)
+    offs = np.array(list(np.ndindex(*(2,) * d)), dtype=np.float64)  # [C, d] corner offsets
+    sign = 2.0 * offs - 1.0
+    # centred multilinear coefficients: β_S = 2^(|S|−d) Σ_k v_k Π_{i∈S} (2 k_i − 1)
+    subsets = [np.array(sub, dtype=bool) for sub in np.ndindex(*(2,) * d)]
+    nonlin = np.array([np.prod(np.where(m, sign, 1.0), 1) * 2.0 ** (m.sum() - d) * 2.0 ** -m.sum()
+                       for m in subsets if m.sum() >= 2])  # [S≥2, C]: β_S 2^-|S| per corner value
+    grad_w = np.array([sign[:, i] * 2.0 ** (1 - d) for i in range(d)])  # [d, C]: g_i
+    # box edges: corner pairs that differ along one axis
+    edges = np.array([(a, b) for a in range(len(offs)) for b in range(len(offs))
+                      if a < b and np.abs(offs[a] - offs[b]).sum() == 1])
+    # the 2^d corner values of every cell, [cells, C], and each cell's lower corner index
+    cv = np.stack([phi[tuple(slice(int(o), phi.shape[k] - 1 + int(o)) for k, o in enumerate(off))]
+                   .reshape(-1) for off in offs], 1)
+    idx = np.stack(np.meshgrid(*[np.arange(n - 1) for n in phi.shape], indexing="ij"), -1)
+    idx = idx.reshape(-1, d).astype(np.float64)
+    best = float(lower)
+    boundary = np.concatenate([np.take(phi, [0, -1], axis=k).reshape(-1) for k in range(d)])
+    if boundary.min() < 0:  # solid leaves the grid: Φ outside = Φ_boundary + distance
+        far = np.max(np.linalg.norm(origin + h * offs * (np.asarray(phi.shape) - 1), axis=1))
+        return max(best, far - float(boundary.min()))
+    # cells without a corner Φ < 0 hold no solid; cells whose farthest corner is within
+    # lower + tol·h cannot raise the bound
+    far = np.linalg.norm(origin + h * (idx[:, None, :] + offs[None]), axis=-1).max(1)
+    keep = (cv.min(1) < 0) & (far > best + tol * h)
+    cv, idx = cv[keep], idx[keep]
+    u = np.zeros_like(idx)  # each box: its cell, its lower corner u in [0, 1]^d, size s
+    s = 1.0
+    while cv.shape[0]:
+        lc = u[:, None, :] + s * offs[None]  # [B, C, d] box corners in cell coordinates
+        w = np.prod(np.where(offs[None, None, :, :] > 0, lc[:, :, None, :],
+                             1.0 - lc[:, :, None, :]), -1)  # [B, C(box), C(cell)]
+        val = np.einsum("bkc,bc->bk", w, cv)  # Φ at the box corners
+        pos = origin + h * (idx[:, None, :] + lc)  # [B, C, d]
+        neg = val < 0
+        if np.any(neg):
+            best = max(best, float(np.linalg.norm(pos, axis=-1)[neg].max()))
+        e = np.abs(val @ nonlin.T).sum(1)  # [B]
+        # the linear lower bound Φ_c + g·(τ − ½) − E at the box corners, [B, C]
+        lin = val.mean(1)[:, None] + (val @ grad_w.T) @ (0.5 * sign).T - e[:, None]
+        inside = lin <= 0
+        r_corner = np.where(inside, np.linalg.norm(pos, axis=-1), -np.inf).max(1)
+        la, lb = lin[:, edges[:, 0]], lin[:, edges[:, 1]]
+        cut = (la <= 0) != (lb <= 0)
+        f = np.where(cut, la / np.where(cut, la - lb, 1.0), 0.0)[..., None]
+        pe = pos[:, edges[:, 0]] + f * (pos[:, edges[:, 1]] - pos[:, edges[:, 0]])
+        r_edge = np.where(cut, np.linalg.norm(pe, axis=-1), -np.inf).max(1)
+        upper = np.maximum(r_corner, r_edge)
+        live = upper > best + tol * h
+        if not np.any(live):
+            break
+        if live.sum() * 2 ** d > max_boxes or s < 1e-6:
+            return max(best + tol * h, float(upper[live].max()))
+        cv, idx, u = cv[live], idx[live], u[live]
+        s = s / 2
+        u = (u[:, None, :] + s * offs[None]).reshape(-1, d)
+        cv = np.repeat(cv, 2 ** d, axis=0)
+        idx = np.repeat(idx, 2 ** d, axis=0)
+    return best + tol * h
+
+
 def solid_cover(phi, origin, spacing: float, radius: float,
                 max_spheres: int = MAX_COVER_SPHERES):
     """(centres [S, d], radii [S]) of body-frame spheres whose union covers the solid Φ < 0.
@@ -132,7 +234,8 @@ def solid_cover(phi, origin, spacing: float, radius: float,
     (farthest-point start, deterministic); the S kept (1 … ``max_spheres``) minimises the
     covered volume inside the bounding sphere × (1 + 0.1 S) — a proxy for the narrow
     phase's cost (nodes that survive the culling vs. tests per node). S = 1 returns the
-    bounding sphere itself (centroid, ``radius``): no gain over it for round grains.
+    bounding sphere itself (centroid, ``radius``; pass the culling radius, `solid_extent`):
+    no gain over it for round grains.
     """
     phi = np.asarray(phi, dtype=np.float64)
     d = phi.ndim
@@ -232,7 +335,9 @@ def make_template(
     if d == 3:  # compact blocks of nodes for the narrow phase's culling (order is free in 3D)
         perm = block_order(nodes, NODE_BLOCK[3])
         nodes, node_weight = nodes[perm], node_weight[perm]
-    cover_c, cover_r = solid_cover(phi, origin, spacing, radius)
+    reach = solid_extent(phi, origin, spacing,
+                         lower=max(float(radius), float(np.max(np.linalg.norm(nodes, axis=1)))))
+    cover_c, cover_r = solid_cover(phi, origin, spacing, reach)
     return GrainTemplates(
         phi=jnp.asarray(phi)[None],
         origin=jnp.asarray(np.asarray(origin, dtype=np.float64))[None],
@@ -248,6 +353,7 @@ def make_template(
         density=jnp.asarray([density]),
         cover_center=jnp.asarray(cover_c)[None],
         cover_radius=jnp.asarray(cover_r)[None],
+        reach=jnp.asarray([reach]),
     )
 
 
@@ -284,12 +390,14 @@ def stack(templates: Sequence[GrainTemplates]) -> GrainTemplates:
         cc = [np.asarray(t.cover_center) if t.cover_center is not None
               else np.zeros((1, 1, d)) for t in templates]
         cr = [np.asarray(t.cover_radius) if t.cover_radius is not None
-              else np.asarray(t.radius)[:, None] for t in templates]
+              else np.asarray(t.culling_radius)[:, None] for t in templates]
         s_max = max(c.shape[1] for c in cc)
         cover["cover_center"] = jnp.asarray(np.concatenate(
             [np.concatenate([c] + [c[:, :1]] * (s_max - c.shape[1]), 1) for c in cc], 0))
         cover["cover_radius"] = jnp.asarray(np.concatenate(
             [np.concatenate([r] + [r[:, :1]] * (s_max - r.shape[1]), 1) for r in cr], 0))
+    if any(t.reach is not None for t in templates):
+        cover["reach"] = jnp.asarray(np.concatenate([np.asarray(t.culling_radius) for t in templates]))
     return GrainTemplates(**{f: jnp.asarray(np.concatenate(v, axis=0)) for f, v in out.items()},
                           **cover)
 

@@ -22,7 +22,7 @@ R = 1e-3
 
 def _unculled(tmpl):
     """The same templates with culling that keeps every node (bounding radius ×1e3, no cover)."""
-    return tmpl.replace(radius=tmpl.radius * 1e3, cover_center=None, cover_radius=None)
+    return tmpl.replace(radius=tmpl.radius * 1e3, cover_center=None, cover_radius=None, reach=None)
 
 
 def _full_contacts(c, tmpl):
@@ -170,12 +170,79 @@ def test_solid_cover_contains_the_interpolated_solid(make, rng):
     assert in_cover.mean() < 0.8
 
 
+def _phi_at(tmpl, pts):
+    return np.asarray(jax.vmap(lambda y: levelset.value(tmpl.phi[0], tmpl.origin[0], tmpl.spacing[0],
+                                                        y, tmpl.grid_shape[0]))(jnp.asarray(pts)))
+
+
+@pytest.mark.parametrize("make,circum", [(lambda: ellipse(2 * R, R, n_nodes=96), 2 * R),
+                                         (lambda: capsule(2 * R, 0.5 * R, n_nodes=90), 1.5 * R),
+                                         (lambda: ellipsoid(2 * R, R, 0.6 * R, spacing=R / 6), 2 * R)])
+def test_culling_radius_bounds_the_interpolated_solid_tightly(make, circum, rng):
+    """`solid_extent`: no point of the interpolated solid lies past the culling radius, and
+    the bound is tight: these shapes are convex, so their interpolated solid lies inside the
+    exact one (the linear interpolant of a convex Φ is ≥ Φ, Jensen) and the bound may pass
+    the circumradius by its slack (0.01 h) only."""
+    tmpl = make()
+    d, h = tmpl.dim, float(tmpl.spacing[0])
+    reach = float(tmpl.reach[0])
+    assert reach >= float(tmpl.radius[0])
+    assert reach <= circum + 0.0101 * h  # slack 0.01 h (+1 % of it for round-off of float64)
+    # the solid's farthest points: sampled densely in the shell around the circumradius
+    u = rng.standard_normal((200000, d))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    pts = u * rng.uniform(circum - 2 * h, circum + 2 * h, (u.shape[0], 1))
+    inside = _phi_at(tmpl, pts) < 0
+    assert inside.sum() > 1000
+    assert np.linalg.norm(pts[inside], axis=1).max() <= reach
+
+
+def test_culling_keeps_the_nodes_of_a_partner_touching_past_the_farthest_node():
+    """A grain whose nodes miss its tip: the interpolated solid reaches past the farthest node
+    (the bounding radius), so culling at that radius would drop every node of a partner that
+    touches the tip only. The culling radius (`solid_extent`) keeps them."""
+    from granjax.shape.templates import make_template
+
+    base = ellipsoid(2 * R, R, R, n_nodes=402, spacing=R / 5)
+    nodes = np.asarray(base.nodes[0])
+    axis = int(np.argmax(np.abs(nodes).max(0)))  # the long axis of the body frame
+    keep = np.abs(nodes[:, axis]) < 0.9 * 2 * R  # no node on the caps past 1.8 R (farthest: 1.85 R)
+    trimmed = make_template(np.asarray(base.phi[0]), np.asarray(base.origin[0]), float(base.spacing[0]),
+                            nodes[keep], np.asarray(base.node_weight[0])[keep], float(base.volume[0]),
+                            np.asarray(base.inertia[0]) / float(base.density[0]),
+                            density=float(base.density[0]))
+    r_nodes = float(trimmed.radius[0])
+    assert r_nodes < 1.9 * R and float(trimmed.reach[0]) > 1.99 * R
+    from granjax.shape import sphere
+
+    tmpl = stack([trimmed, sphere(0.5 * R, n_nodes=200)])
+    overlap = 0.05 * R  # the small sphere presses 0.05 R into the tip: its nodes sit past r_nodes
+    x = np.zeros((2, 3))
+    x[1, axis] = 2 * R + 0.5 * R - overlap
+    s = dem.init_state(x, tmpl, orientation=np.tile([1.0, 0, 0, 0], (2, 1)), template=[0, 1])
+    p = dem.make_params(3, dt=1e-7, k_n=1e9, gravity=[0.0] * 3)
+    nphase = jax.jit(lambda st, cc, tt: contact.narrow_phase(st, cc, tt, p))
+    c = dem.BroadPhase(tmpl, skin=0.1 * R, verbose=False).build(s, p)
+    culled = nphase(s, c, tmpl)
+    full = nphase(s, _full_contacts(c, tmpl), _unculled(tmpl))
+    f_full = np.asarray(full.f_el)
+    assert np.abs(f_full).max() > 0  # they touch
+    # the same nonzero terms in the same order: float64 round-off of the sums (1e-12)
+    np.testing.assert_allclose(np.asarray(culled.f_el), f_full, rtol=0, atol=1e-12 * np.abs(f_full).max())
+    # the check can fail: culled at the farthest node's radius, the contact is lost
+    blind = tmpl.replace(reach=tmpl.radius, cover_radius=jnp.minimum(tmpl.cover_radius,
+                                                                     tmpl.radius[:, None]))
+    c_blind = dem.BroadPhase(blind, skin=0.1 * R, verbose=False).build(s, p)
+    lost = np.asarray(nphase(s, c_blind, blind).f_el)
+    assert np.abs(lost).max() < 0.5 * np.abs(f_full).max()
+
+
 def test_solid_cover_of_a_round_grain_is_its_bounding_sphere():
     from granjax.shape import sphere
 
     t = sphere(R)
     np.testing.assert_array_equal(np.asarray(t.cover_center), np.zeros((1, 1, 3)))
-    assert float(t.cover_radius[0, 0]) == float(t.radius[0])
+    assert float(t.cover_radius[0, 0]) == float(t.reach[0])
 
 
 def test_block_order_makes_compact_blocks(rng):
