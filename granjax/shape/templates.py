@@ -307,6 +307,7 @@ def make_template(
     *,
     density: float = DEFAULT_DENSITY,
     radius: float | None = None,
+    reach: float | None = None,
 ) -> GrainTemplates:
     """Assemble one template (T = 1) from body-frame data (low-level constructor).
 
@@ -316,6 +317,8 @@ def make_template(
       volume: area (2D) / volume (3D).
       inertia_per_density: 2D polar moment / ρ (scalar) or 3D principal moments / ρ [3].
       density: ρ; radius: bounding radius (default: max node distance).
+      reach: the culling radius, a bound of |x| over the interpolated solid (default:
+        `solid_extent`, ≥ radius); give it only where it is proven (`disk`, `sphere`).
     """
     phi = np.asarray(phi, dtype=np.float64)
     nodes = np.asarray(nodes, dtype=np.float64)
@@ -335,8 +338,9 @@ def make_template(
     if d == 3:  # compact blocks of nodes for the narrow phase's culling (order is free in 3D)
         perm = block_order(nodes, NODE_BLOCK[3])
         nodes, node_weight = nodes[perm], node_weight[perm]
-    reach = solid_extent(phi, origin, spacing,
-                         lower=max(float(radius), float(np.max(np.linalg.norm(nodes, axis=1)))))
+    if reach is None:
+        reach = solid_extent(phi, origin, spacing,
+                             lower=max(float(radius), float(np.max(np.linalg.norm(nodes, axis=1)))))
     cover_c, cover_r = solid_cover(phi, origin, spacing, reach)
     return GrainTemplates(
         phi=jnp.asarray(phi)[None],
@@ -419,7 +423,8 @@ def disk(radius: float, *, n_nodes: int = 100, spacing: float | None = None,
     nodes = radius * np.stack([np.cos(a), np.sin(a)], axis=1)
     area = np.pi * radius**2
     return make_template(phi, origin, h, nodes, np.full(n_nodes, 2 * np.pi * radius / n_nodes),
-                         area, area * radius**2 / 2, density=density, radius=radius)
+                         area, area * radius**2 / 2, density=density, radius=radius,
+                         reach=radius)  # exact Φ is convex: its interpolant is ≥ Φ (Jensen)
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -448,4 +453,5 @@ def sphere(radius: float, *, n_nodes: int = 402, spacing: float | None = None,
     nodes = radius * fibonacci_sphere(n_nodes)
     vol = 4 / 3 * np.pi * radius**3
     return make_template(phi, origin, h, nodes, np.full(n_nodes, 4 * np.pi * radius**2 / n_nodes),
-                         vol, np.full(3, 0.4 * vol * radius**2), density=density, radius=radius)
+                         vol, np.full(3, 0.4 * vol * radius**2), density=density, radius=radius,
+                         reach=radius)  # exact Φ is convex: its interpolant is ≥ Φ (Jensen)

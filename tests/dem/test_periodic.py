@@ -153,7 +153,7 @@ def test_periodic_broad_phase_equals_brute_force_minimum_image(d, periodic):
     s = dem.init_state(x, tmpl, template=tidx)
     p = dem.make_params(d, dt=1e-6, k_n=1e8, gravity=np.zeros(d), period=period,
                         origin=origin)
-    radius = np.asarray(tmpl.radius)[tidx]
+    radius = np.asarray(tmpl.culling_radius)[tidx]  # what the broad phase prunes with
     bp = dem.BroadPhase(tmpl, skin=skin, verbose=False)
     c = bp.build(s, p)
     want = _brute_pairs(x, radius, skin, period)
@@ -168,7 +168,7 @@ def test_periodic_broad_phase_equals_brute_force_minimum_image(d, periodic):
     s1 = s.replace(x=s.x + jnp.asarray(rng.normal(scale=1.5 * R, size=x.shape)))
     nb, lo, hi = bp.device_carry()
     dev, _, ok = jax.jit(contact.device_rebuild, static_argnames=("period",))(
-        s1, c, nb, lo, hi, tmpl.radius[s1.template], period=p.period)
+        s1, c, nb, lo, hi, tmpl.culling_radius[s1.template], period=p.period)
     assert bool(ok)
     assert _listed(dev, n) == _brute_pairs(np.asarray(s1.x), radius, skin, period)
     assert _listed(bp.build(s1, p, old=c), n) == _listed(dev, n)

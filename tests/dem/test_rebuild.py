@@ -41,7 +41,7 @@ def test_device_rebuild_equals_host_build_and_carries_history():
     rng = np.random.default_rng(3)
     s1 = s.replace(x=s.x + jnp.asarray(rng.normal(scale=0.4 * R, size=s.x.shape)))
     nb, lo, hi = bp.device_carry()
-    radius = tmpl.radius[s1.template]
+    radius = tmpl.culling_radius[s1.template]
     dev, nb1, ok = jax.jit(contact.device_rebuild)(s1, c0, nb, lo, hi, radius)
     host = bp.build(s1, p, old=c0)
     assert bool(ok)
@@ -66,7 +66,7 @@ def test_device_rebuild_refuses_when_a_buffer_must_grow():
     s1 = s.replace(x=0.5 * s.x)
     nb, lo, hi = bp.device_carry()
     dev, _, ok = jax.jit(contact.device_rebuild)(s1, c0.replace(stale=jnp.ones((), bool)), nb,
-                                                 lo, hi, tmpl.radius[s1.template])
+                                                 lo, hi, tmpl.culling_radius[s1.template])
     assert not bool(ok)
     np.testing.assert_array_equal(np.asarray(dev.pairs), np.asarray(c0.pairs))  # untouched
     assert bool(dev.stale)  # still stale: the host must rebuild (and reallocate)
