@@ -5,26 +5,14 @@ closed forms at tolerances far below float32's 1e-7 relative resolution. Tests
 of the float32 default build their arrays with an explicit dtype.
 """
 
-import os
-
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# Compiled programs go to a disk cache that the xdist workers share: a program that another
-# worker (or this one, after `jax.clear_caches` or a new jit wrapper) already compiled is
-# loaded instead of compiled again, and a second run of the suite starts warm. The cache key
-# is the program and the compile options, so results do not depend on it. Programs that
-# compile in under a second are not worth the disk round trip. GRANJAX_TEST_JAX_CACHE=""
-# switches it off.
-_CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
-                        os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                     ".pytest_cache", "jax"))
-if _CACHE:
-    jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# No persistent compilation cache: JAX 0.10's CPU executable serialisation segfaulted in a
+# cache write (tests/packing, a 3D pluviation chunk) when the workers shared one (session 10).
 
 
 @pytest.fixture
