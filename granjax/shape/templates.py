@@ -167,7 +167,7 @@ def solid_extent(phi, origin, spacing: float, *, lower: float = 0.0, tol: float 
     sign = 2.0 * offs - 1.0
     # centred multilinear coefficients: β_S = 2^(|S|−d) Σ_k v_k Π_{i∈S} (2 k_i − 1)
     subsets = [np.array(sub, dtype=bool) for sub in np.ndindex(*(2,) * d)]
-    nonlin = np.array([np.prod(np.where(m, sign, 1.0), 1) * 2.0 ** (m.sum() - d) * 2.0 ** -m.sum()
+    nonlin = np.array([np.prod(np.where(m, sign, 1.0), 1) * 2.0 ** -d
                        for m in subsets if m.sum() >= 2])  # [S≥2, C]: β_S 2^-|S| per corner value
     grad_w = np.array([sign[:, i] * 2.0 ** (1 - d) for i in range(d)])  # [d, C]: g_i
     # box edges: corner pairs that differ along one axis
