@@ -142,7 +142,8 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
     along x) → ``n_nodes`` nodes equally spaced in arc length, Φ = signed
     distance to the contour polygon on a ``grid_size``² grid of spacing
     ``pixel_size`` centred on the centroid, area / mass / polar inertia /
-    bounding radius from the polygon. The topology is taken from the image
+    bounding radius from the polygon, culling radius = bounding radius + h √2 / 2
+    (proven below). The topology is taken from the image
     (host) unless given. Differentiable almost everywhere (the min in Φ and
     the arc-length resampling have kinks where the nearest segment or the
     segment holding a node changes). SPEC G5, V4.
@@ -174,10 +175,16 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
     area = props["area"]
     polar = jnp.trace(J)
     radius = jnp.max(jnp.linalg.norm(body, axis=1))
+    # Culling radius, proven without a host-side search (so it stays traceable): Φ is the
+    # polygon's exact signed distance, 1-Lipschitz, so at a point x of a grid cell its
+    # multilinear interpolant Σ w_c Φ(c) ≥ Φ(x) − Σ w_c |x − c| ≥ Φ(x) − h √d / 2 (Jensen:
+    # Σ w_c |x − c|² = h² Σ_i t_i (1 − t_i) ≤ d h² / 4). Where the interpolant is < 0, x lies
+    # within h √2 / 2 of the polygon, whose points are within its farthest vertex (radius).
+    reach = radius + h * np.sqrt(2.0) / 2
     one = lambda x: jnp.asarray(x)[None]
     return GrainTemplates(
         phi=phi[None], origin=one(jnp.array([ax[0], ax[0]])), spacing=one(h),
         grid_shape=jnp.array([[grid_size, grid_size]], dtype=jnp.int32), nodes=nodes[None],
         node_weight=jnp.full((1, n_nodes), length / n_nodes), node_mask=jnp.ones((1, n_nodes), bool),
         volume=one(area), mass=one(density * area), inertia=one(density * polar), radius=one(radius),
-        density=one(jnp.asarray(density, dtype=poly.dtype)))
+        density=one(jnp.asarray(density, dtype=poly.dtype)), reach=one(reach))

@@ -101,6 +101,16 @@ def test_contour_path_matches_from_image(space):
     # O(h² κ) = (0.045 m)² / (radius ≳ 0.3 m) ≈ 0.007 h; allow 0.05 h
     phi_nodes = jax.vmap(lambda x: value(t.phi[0], t.origin[0], t.spacing[0], x))(t.nodes[0])
     assert float(jnp.max(jnp.abs(phi_nodes))) < 0.05 * 0.045
+    # The traceable culling radius (farthest vertex + h √2 / 2) bounds the interpolated solid:
+    # at least the host-side branch-and-bound bound (`solid_extent`, itself an upper bound
+    # with slack 0.01 h) minus that slack, and looser than it by at most the h √2 / 2 margin.
+    from granjax.shape.templates import solid_extent
+
+    h = 0.045
+    tight = solid_extent(np.asarray(t.phi[0]), np.asarray(t.origin[0]), h)
+    reach = float(t.culling_radius[0])
+    assert reach >= tight - 0.0101 * h and reach >= float(t.radius[0])
+    assert reach - tight <= np.sqrt(2) / 2 * h + 0.0101 * h
 
 
 def test_grain_area_and_inertia_gradients_match_finite_differences(space):
