@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
-from granjax.dem.step import _forces, contact_forces, critical_dt, energy, refresh_forces, step
+from granjax.dem.step import _body_and_damping, _forces, contact_forces, critical_dt, energy, refresh_forces, step
 
 TRACE_COUNT = {"chunk": 0}
 
@@ -102,10 +102,15 @@ def unbalanced_force_ratio(state: State, contacts: Contacts, templates, params: 
 def _evaluate(state: State, contacts: Contacts, templates, params: Params):
     """(state with refreshed force/torque, unbalanced-force ratio, ContactForces, (nodes, wall
     pairs) needed by the narrow / wall phase): one compile."""
-    state = refresh_forces(state, contacts, templates, params)
+    # One contact evaluation for both (two inlined copies of the narrow and wall phases
+    # doubled this program's compile time: ~11 s against ~10 s for a whole step chunk).
+    f_c, t_c, _, _, needed, _, cf = _forces(state, contacts, templates, params, increment=False,
+                                             contact_sums=True)
+    force, torque = _body_and_damping(f_c, t_c, state, templates, params)
+    state = state.replace(force=force, torque=torque)
     p0 = params.replace(global_damping=jnp.zeros_like(params.global_damping),
                         local_damping=jnp.zeros_like(params.local_damping))
-    force, _, _, _, needed, _, cf = _forces(state, contacts, templates, p0, increment=False)
+    force, _ = _body_and_damping(f_c, t_c, state, templates, p0)
     mobile = state.active & ~state.fixed
     net = jnp.sqrt(jnp.sum(force**2, -1))
     mean_net = jnp.sum(jnp.where(mobile, net, 0.0)) / jnp.maximum(jnp.sum(mobile), 1)

@@ -58,7 +58,34 @@ def _masses(state, templates):
     return m, inertia
 
 
-def _forces(state: State, contacts: Contacts, templates, params: Params, increment: bool):
+def _body_and_damping(force, torque, state: State, templates, params: Params):
+    """Contact force / torque sums + gravity and external force − global and local damping,
+    zero on fixed and inactive grains (the net force and torque the integrator uses)."""
+    d = state.dim
+    m, inertia = _masses(state, templates)
+    w_world = jax.vmap(world_angular_velocity)(state.orientation, state.w)
+    mobile = state.active & ~state.fixed
+    force = force + m[:, None] * params.gravity + state.f_ext
+    force = force - params.global_damping * m[:, None] * state.v
+    rot_mom = (inertia * state.w if d == 2
+               else jax.vmap(world_angular_velocity)(state.orientation, inertia * state.w))
+    torque = torque - params.global_damping * rot_mom
+    force = force - params.local_damping * jnp.abs(force) * jnp.sign(state.v)
+    torque = torque - params.local_damping * jnp.abs(torque) * jnp.sign(w_world)
+    keep = mobile[:, None]
+    force = jnp.where(keep, force, 0.0)
+    torque = jnp.where(mobile if d == 2 else keep, torque, 0.0)
+    return force, torque
+
+
+def _forces(state: State, contacts: Contacts, templates, params: Params, increment: bool,
+            contact_sums: bool = False):
+    """The contact phases and the pair / wall laws at ``state``: (net force, net torque, new
+    tangential springs, new wall springs, buffer needs, node lists, ContactForces).
+
+    With ``contact_sums`` the first two are the contact sums alone (no gravity, external
+    force or damping: `_body_and_damping` adds those), so one evaluation serves several
+    damping settings."""
     n, d = state.x.shape
     m, inertia = _masses(state, templates)
     w_world = jax.vmap(world_angular_velocity)(state.orientation, state.w)
@@ -128,17 +155,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         n_walls = n_wall_nodes = jnp.zeros((), jnp.int32)
         wall_nodes = contacts.wall_nodes
 
-    # body forces and damping
-    force = force + m[:, None] * params.gravity + state.f_ext
-    force = force - params.global_damping * m[:, None] * state.v
-    rot_mom = (inertia * state.w if d == 2
-               else jax.vmap(world_angular_velocity)(state.orientation, inertia * state.w))
-    torque = torque - params.global_damping * rot_mom
-    force = force - params.local_damping * jnp.abs(force) * jnp.sign(state.v)
-    torque = torque - params.local_damping * jnp.abs(torque) * jnp.sign(w_world)
-    keep = mobile[:, None]
-    force = jnp.where(keep, force, 0.0)
-    torque = jnp.where(mobile if d == 2 else keep, torque, 0.0)
+    if not contact_sums:
+        force, torque = _body_and_damping(force, torque, state, templates, params)
     out = ContactForces(
         pairs=pairs, force=f_pair, normal=fn, tangential=fts, point=g.point, overlap=g.delta,
         touching=fn > 0, wall_force=f_w, wall_normal=fnw,
