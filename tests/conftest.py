@@ -45,18 +45,34 @@ def _keep_compiled_programs(monkeypatch):
     monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 10**9)
 
 
+#: Memory maps past which a finished test file's compiled programs are dropped: the largest
+#: file (tests/dem/test_periodic.py) adds ~26,000 maps on its own, so a worker stays below
+#: 20,000 + 26,000 ≈ 46,000, well under vm.max_map_count (65,530 by default).
+MAPS_BEFORE_CLEARING = 20_000
+
+
+def _memory_maps() -> int | None:
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: no count, clear after every file
+        return None
+
+
 @pytest.fixture(autouse=True, scope="module")
-def _release_compiled_programs_after_each_file():
-    """Drop every compiled program when a test file is done.
+def _release_compiled_programs_when_maps_run_high():
+    """Drop every compiled program after a test file once the process holds many maps.
 
     A compiled CPU program holds memory mappings (~20 for a small function, ~1,000 for an
     engine chunk; see `granjax.dem.run.MAX_CACHED_PROGRAMS`), and a pytest worker runs many
     files in one process with the engine's own eviction switched off (above). Kept for the
-    whole session, the mappings of a worker's few hundred programs reached the kernel's
-    vm.max_map_count (65,530) and the worker died mid-test (CI, stop 16:
-    test_pluviation's checkpoint test, late in its worker's run). With --dist loadfile a file
-    never shares compiled programs with another file anyway.
+    whole session, a worker's programs would reach ~88,000 maps (measured, CI's order of
+    files) and the worker died mid-test at the kernel's vm.max_map_count (CI, stop 16:
+    test_pluviation's checkpoint test). Below the threshold the programs are kept, so files
+    still share the small ones (primitives run op by op compile once per shape).
     """
     yield
-    jax.clear_caches()
-    gc.collect()
+    maps = _memory_maps()
+    if maps is None or maps > MAPS_BEFORE_CLEARING:
+        jax.clear_caches()
+        gc.collect()

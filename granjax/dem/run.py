@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
-from granjax.dem.step import _body_and_damping, _forces, contact_forces, critical_dt, energy, refresh_forces, step
+from granjax.dem.step import ContactForces, _body_and_damping, _forces, contact_forces, critical_dt, energy, refresh_forces, step
 
 TRACE_COUNT = {"chunk": 0}
 
@@ -57,6 +57,9 @@ class RunInfo:
     reallocations: list = field(default_factory=list)
     wall_time_s: float = 0.0
     broad_phase: BroadPhase | None = None
+    #: `contact_forces` at the returned state and contacts when the run ended at rest (the
+    #: last rest check evaluated them: no separate compile of `contact_forces`); else None.
+    forces: ContactForces | None = None
 
 
 def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
@@ -290,11 +293,13 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         unb = None
         if until_rest:
             if ke_now < ke_threshold:  # the force evaluation only when rest is possible
-                unb = float(_evaluate_jit(state, contacts, templates, params)[1])
+                _, unb, cf_rest, _ = _evaluate_jit(state, contacts, templates, params)
+                unb = float(unb)
                 if unb < unbalanced_threshold:
                     consecutive += 1
                     if consecutive >= rest_checks:
                         info.reached_rest = True
+                        info.forces = cf_rest
                 else:
                     consecutive = 0
             else:

@@ -135,10 +135,13 @@ def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
     # Too small a buffer: the run reports it, reallocates, and ends like a roomy run.
     out_small = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=1,
                         verbose=False)
-    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50,
-                      wall_capacity=3 * 4 * k, verbose=False)
     grown = [r for r in out_small[2].reallocations if r[0] == "walls"]
     assert grown and grown[0][1] == 1 and grown[0][2] >= int(np.ceil(1.5 * needed)) + 16
+    # The roomy run starts with the grown buffer (room for every triple in reach from the
+    # start; it reuses the programs compiled for it) and never reallocates.
+    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50,
+                      wall_capacity=out_small[2].wall_capacity, verbose=False)
+    assert out_big[2].wall_capacity >= needed and not out_big[2].reallocations
     np.testing.assert_allclose(np.asarray(out_small[0].x), np.asarray(out_big[0].x),
                                rtol=0, atol=1e-15)
 
