@@ -33,7 +33,8 @@ import jax.numpy as jnp
 
 from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
-from granjax.dem.step import ContactForces, _body_and_damping, _forces, contact_forces, critical_dt, energy, refresh_forces, step
+from granjax.dem.step import (ContactForces, _body_and_damping, _forces, contact_forces, critical_dt,
+                              energy, refresh_forces, step)
 
 TRACE_COUNT = {"chunk": 0}
 

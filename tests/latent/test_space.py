@@ -103,7 +103,11 @@ def test_contour_path_matches_from_image(space):
     assert float(jnp.max(jnp.abs(phi_nodes))) < 0.05 * 0.045
     # The traceable culling radius (farthest vertex + h √2 / 2) bounds the interpolated solid:
     # at least the host-side branch-and-bound bound (`solid_extent`, itself an upper bound
-    # with slack 0.01 h) minus that slack, and looser than it by at most the h √2 / 2 margin.
+    # with slack 0.01 h) minus that slack (a theorem: both bound the same solid). The second
+    # check is not a theorem: it holds while the interpolated solid reaches the farthest
+    # vertex to within the slack, as it does for this rounded grain. Bilinear interpolation
+    # can cut a sharp vertex off (a 40 × 24 px ellipse: solid to 0.9033, vertex 0.9070), and
+    # then the margin exceeds h √2 / 2 by that cut.
     from granjax.shape.templates import solid_extent
 
     h = 0.045
