@@ -1,8 +1,14 @@
-"""Compile time of the programs one `dem.run` builds, per program (seconds, CPU backend).
+"""Compile time of the programs one `dem.run` builds, per program and per run (seconds, CPU).
 
-A run compiles, per set of buffer capacities: the step chunk (`lax.scan` of `step` with the
-in-place list rebuild), the evaluation (`_evaluate`: refreshed forces, the rest check's
-unbalanced-force ratio, the buffer needs) and, for a packing's report, `contact_forces`.
+A run compiles, per set of buffer capacities, one program: the step chunk (`lax.scan` of
+`step` with the in-place list rebuild; the forces before the first step, the rest check's
+unbalanced-force ratio and the buffer needs come out of it too). Before session 12 it also
+compiled the evaluation `_evaluate`; that row is printed when the imported granjax has it
+(an A/B against an older tree: ``PYTHONPATH`` does not override an editable install, so
+pass ``--tree DIR`` to import granjax from DIR). ``contact_forces`` is the public
+per-contact evaluation, for scale. "run" is the first `dem.run` of 100 steps in a fresh
+process state minus the second, identical one: everything a run pays before its first step
+(tracing, compiling, the eager host-side ops), as a user sees it.
 Scenario: a settled-looking pile in a walled box (2D: 3 × 3 disks of 64 nodes; 3D: 2 × 2 × 2
 spheres of 200 nodes), float64. Each program is lowered and compiled fresh in this process
 (`jax.clear_caches()` before each), so the numbers are XLA compile times, not cache hits.
@@ -51,12 +57,31 @@ def compile_seconds(fn, *args, **static):
     return time.perf_counter() - t0
 
 
+def run_seconds(dem, s, tmpl, p, chunk):
+    """First minus second wall time of the same 100-step `dem.run` after `jax.clear_caches()`."""
+    import jax
+
+    jax.clear_caches()
+    kw = dict(n_steps=100, until_rest=False, chunk=chunk, verbose=False)
+    t = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        jax.block_until_ready(dem.run(s, tmpl, p, **kw)[0].x)
+        t.append(time.perf_counter() - t0)
+    return t[0] - t[1]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dim", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=500)
+    ap.add_argument("--tree", default=None, help="import granjax from this source tree")
     a = ap.parse_args()
+    if a.tree:
+        import sys
+
+        sys.path.insert(0, a.tree)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -68,12 +93,14 @@ def main():
         progs = {
             "chunk": lambda: compile_seconds(run_mod._chunk_jit, s, c, tmpl, p, a.chunk,
                                              bp.device_carry(), n=a.chunk),
-            "evaluate": lambda: compile_seconds(run_mod._evaluate_jit, s, c, tmpl, p),
             "contact_forces": lambda: compile_seconds(dem.contact_forces, s, c, tmpl, p),
+            "run": lambda: run_seconds(dem, s, tmpl, p, a.chunk),
         }
+        if hasattr(run_mod, "_evaluate_jit"):
+            progs["evaluate"] = lambda: compile_seconds(run_mod._evaluate_jit, s, c, tmpl, p)
         for name, f in progs.items():
             t = [f() for _ in range(a.repeat)]
-            print(f"dim={dim} {name:15s} compile {min(t):6.2f} s (min of {a.repeat}: "
+            print(f"dim={dim} {name:15s} {min(t):6.2f} s (min of {a.repeat}: "
                   + ", ".join(f"{v:.2f}" for v in t) + ")", flush=True)
 
 

@@ -14,10 +14,14 @@ steps at a time, and between chunks
   1e-4 · N · m̄ · |g| · R̄, YADE's ratio in ../shared/peers/yade) and the
   unbalanced-force ratio mean_i|ΣF_i| / mean_c|F_c| below
   ``unbalanced_threshold`` (Tu & Andrade 2008), at ``rest_checks``
-  consecutive checks.
+  consecutive checks. Both come from the chunk's last step: its kinetic energy
+  and the forces it evaluated at the returned positions (YADE's convention:
+  ``unbalancedForce()`` reads the forces of the last step).
 
-The chunk function is compiled once per (capacity, node capacity, chunk
-length, dtype); `TRACE_COUNT` counts its traces.
+A run compiles one program per (capacities, chunk length, dtype): the chunk. The
+forces before the first step (and the initial overlap check and buffer needs)
+come from the same program, run for one step with dt = 0. `TRACE_COUNT` counts
+the chunk's traces.
 """
 
 from __future__ import annotations
@@ -33,8 +37,8 @@ import jax.numpy as jnp
 
 from granjax.dem.contact import BroadPhase, Contacts, device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
-from granjax.dem.step import (ContactForces, _body_and_damping, _forces, contact_forces, critical_dt,
-                              energy, refresh_forces, step)
+from granjax.dem.step import (ContactForces, _forces, _step, _unbalanced_ratio, contact_forces,
+                              critical_dt, energy, refresh_forces)
 
 TRACE_COUNT = {"chunk": 0}
 
@@ -58,19 +62,31 @@ class RunInfo:
     reallocations: list = field(default_factory=list)
     wall_time_s: float = 0.0
     broad_phase: BroadPhase | None = None
-    #: `contact_forces` at the returned state and contacts when the run ended at rest (the
-    #: last rest check evaluated them: no separate compile of `contact_forces`); else None.
+    #: When the run ended at rest: the contact forces of its last step, evaluated at the
+    #: returned positions (those ``state.force`` holds; `contact_forces` at the returned
+    #: state differs by the last half kick of the velocities in the contact damping and
+    #: one spring increment). None otherwise.
     forces: ContactForces | None = None
 
 
 def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
     """Up to ``limit`` of ``n`` scanned steps; with ``rebuild`` = (nbrs, lo, hi) a stale list is
-    rebuilt in place (`contact.device_rebuild`), otherwise stepping stops when it goes stale."""
+    rebuilt in place (`contact.device_rebuild`), otherwise stepping stops when it goes stale.
+
+    Returns (state, contacts, steps done, kinetic energy after each of the n iterations,
+    neighbour list, in-chunk rebuilds, unbalanced-force ratio of the last step's forces,
+    ContactForces of the last step); the last two are zeros / inf if no step was done."""
     TRACE_COUNT["chunk"] += 1
     radius = templates.culling_radius[state.template]
+    zeros = lambda tree: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), tree)
+    _, _, cf0, fc0 = zeros(jax.eval_shape(_step, state, contacts, templates, params))
+
+    def advance(sc):
+        s, c, _, _ = sc
+        return _step(s, c, templates, params)
 
     def body(carry, _):
-        s, c, nb, done, blocked, rebuilt = carry
+        s, c, nb, done, blocked, rebuilt, cf, f_c = carry
         if rebuild is not None:
             want = c.stale & ~c.overflow & ~blocked & (done < limit)
             c, nb, ok = jax.lax.cond(
@@ -80,54 +96,33 @@ def _chunk(state, contacts, templates, params, limit, rebuild=None, *, n: int):
             blocked = blocked | ~ok
             rebuilt = rebuilt + (want & ok).astype(jnp.int32)
         go = ~(c.stale | c.overflow) & (done < limit)
-        s, c = jax.lax.cond(go, lambda sc: step(sc[0], sc[1], templates, params),
-                            lambda sc: sc, (s, c))
-        return (s, c, nb, done + go.astype(jnp.int32), blocked, rebuilt), kinetic_energy(s, templates)
+        s, c, cf, f_c = jax.lax.cond(go, advance, lambda sc: sc, (s, c, cf, f_c))
+        return ((s, c, nb, done + go.astype(jnp.int32), blocked, rebuilt, cf, f_c),
+                kinetic_energy(s, templates))
 
     nb0 = None if rebuild is None else rebuild[0]
     zero = jnp.zeros((), jnp.int32)
-    (state, contacts, nb, done, _, rebuilt), ke = jax.lax.scan(
-        body, (state, contacts, nb0, zero, jnp.zeros((), bool), zero), None, length=n)
-    return state, contacts, done, ke, nb, rebuilt
+    (state, contacts, nb, done, _, rebuilt, cf, f_c), ke = jax.lax.scan(
+        body, (state, contacts, nb0, zero, jnp.zeros((), bool), zero, cf0, fc0), None, length=n)
+    ratio = jnp.where(done > 0, _unbalanced_ratio(f_c, state, templates, params, cf), jnp.inf)
+    return state, contacts, done, ke, nb, rebuilt, ratio, cf
 
 
 _chunk_jit = jax.jit(_chunk, static_argnames=("n",))
 
 
 def unbalanced_force_ratio(state: State, contacts: Contacts, templates, params: Params):
-    """mean over free grains of |net force| / mean |contact force| over touching contacts.
+    """mean over free grains of |net force| / mean |contact force| over touching contacts,
+    evaluated at ``state`` with the stored tangential history.
 
-    Net forces are evaluated without the global and local damping (which would
-    hide an imbalance), with the stored tangential history.
+    Net forces are taken without the global and local damping (which would hide an
+    imbalance). `run`'s rest check computes the same ratio from the forces of its last
+    step (`_chunk`) instead of evaluating them again.
     """
-    return _evaluate(state, contacts, templates, params)[1]
+    f_c, _, _, _, _, _, cf = _forces(state, contacts, templates, params, increment=False,
+                                     contact_sums=True)
+    return _unbalanced_ratio(f_c, state, templates, params, cf)
 
-
-def _evaluate(state: State, contacts: Contacts, templates, params: Params):
-    """(state with refreshed force/torque, unbalanced-force ratio, ContactForces, (nodes, wall
-    pairs) needed by the narrow / wall phase): one compile."""
-    # One contact evaluation for both (two inlined copies of the narrow and wall phases
-    # doubled this program's compile time: ~11 s against ~10 s for a whole step chunk).
-    f_c, t_c, _, _, needed, _, cf = _forces(state, contacts, templates, params, increment=False,
-                                             contact_sums=True)
-    force, torque = _body_and_damping(f_c, t_c, state, templates, params)
-    state = state.replace(force=force, torque=torque)
-    p0 = params.replace(global_damping=jnp.zeros_like(params.global_damping),
-                        local_damping=jnp.zeros_like(params.local_damping))
-    force, _ = _body_and_damping(f_c, t_c, state, templates, p0)
-    mobile = state.active & ~state.fixed
-    net = jnp.sqrt(jnp.sum(force**2, -1))
-    mean_net = jnp.sum(jnp.where(mobile, net, 0.0)) / jnp.maximum(jnp.sum(mobile), 1)
-    fc = jnp.sqrt(jnp.sum(cf.force**2, -1))
-    fw = jnp.sqrt(jnp.sum(cf.wall_force**2, -1))
-    n_c = jnp.sum(cf.touching) + jnp.sum(cf.wall_touching)
-    mean_c = (jnp.sum(jnp.where(cf.touching, fc, 0.0))
-              + jnp.sum(jnp.where(cf.wall_touching, fw, 0.0))) / jnp.maximum(n_c, 1)
-    ratio = jnp.where(mean_c > 0, mean_net / jnp.where(mean_c > 0, mean_c, 1.0), jnp.inf)
-    return state, ratio, cf, needed
-
-
-_evaluate_jit = jax.jit(_evaluate)
 
 #: Compiled chunk / evaluation programs kept per process. Each compiled program holds ~1,000
 #: memory mappings on the CPU backend (measured: a 3D settling run's process grew ~1k maps
@@ -141,7 +136,7 @@ MAX_CACHED_PROGRAMS = 8
 def _bound_compile_cache() -> bool:
     """Clear the chunk / evaluation compile caches if they hold more than MAX_CACHED_PROGRAMS."""
     cleared = False
-    for fn in (_chunk_jit, _evaluate_jit, contact_forces, refresh_forces, energy):
+    for fn in (_chunk_jit, contact_forces, refresh_forces, energy):
         size = getattr(fn, "_cache_size", None)  # jax.jit's cache size (JAX >= 0.4.26)
         if size is not None and size() > MAX_CACHED_PROGRAMS:
             fn.clear_cache()
@@ -253,12 +248,21 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
                                  cover_capacity=cover_capacity,
                                  wall_node_capacity=wall_node_capacity, verbose=verbose)
     contacts = broad_phase.build(state, params, old=contacts)
-    while True:  # the first evaluation must fit the buffers too (forces, overlap check)
-        s0, _, cf, needed = _evaluate_jit(state, contacts, templates, params)
-        if not _grow_buffers(broad_phase, *needed):
+    # The forces at the start (the first half kick uses them), the initial overlap check and
+    # the buffer needs: one step of the chunk program with dt = 0 (positions, velocities and
+    # springs do not move; the returned contacts are dropped), so a run compiles one program.
+    p_eval = params.replace(dt=jnp.zeros_like(params.dt))
+    while True:  # the first evaluation must fit the buffers too
+        s0, c0, done0, _, _, _, _, cf = _chunk_jit(state, contacts, templates, p_eval, 1,
+                                                   broad_phase.device_carry(), n=chunk)
+        if not _grow_buffers(broad_phase, c0.n_nodes_needed, c0.n_walls_needed,
+                             c0.n_blocks_needed, c0.n_cover_needed, c0.n_wall_nodes_needed):
             break
         contacts = broad_phase.build(state, params, old=contacts)
-    state = s0
+    if int(done0) != 1:
+        raise RuntimeError("the initial force evaluation did not run on a fresh contact list "
+                           f"(stale={bool(c0.stale)}, overflow={bool(c0.overflow)})")
+    state = state.replace(force=s0.force, torque=s0.torque)
     if check_overlap:
         check_overlaps(state, cf, templates, overlap_tol)
     if ke_threshold is None:
@@ -269,8 +273,8 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
     consecutive = 0
     while info.steps < limit:
         n = min(chunk, limit - info.steps)
-        s1, c1, done, ke, nb1, rebuilt = _chunk_jit(state, contacts, templates, params, n,
-                                                    broad_phase.device_carry(), n=chunk)
+        s1, c1, done, ke, nb1, rebuilt, unb_last, cf_last = _chunk_jit(
+            state, contacts, templates, params, n, broad_phase.device_carry(), n=chunk)
         if _grow_buffers(broad_phase, c1.n_nodes_needed, c1.n_walls_needed,
                          c1.n_blocks_needed, c1.n_cover_needed, c1.n_wall_nodes_needed):
             # redo the chunk from its start state with the larger buffers
@@ -286,21 +290,21 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         broad_phase.accept(nb1)
         info.steps += done
         info.rebuilds += int(rebuilt)
-        info.ke_history.extend(np.asarray(ke[:done]).tolist())
+        ke = np.asarray(ke)
+        info.ke_history.extend(ke[:done].tolist())
         if bool(contacts.stale):  # a rebuild the chunk could not do (a buffer must grow)
             contacts = broad_phase.build(state, params, old=contacts)
             info.rebuilds += 1
-        ke_now = float(kinetic_energy(state, templates))
+        ke_now = float(ke[-1])  # the returned state's (no step after `done` moves anything)
         unb = None
         if until_rest:
-            if ke_now < ke_threshold:  # the force evaluation only when rest is possible
-                _, unb, cf_rest, _ = _evaluate_jit(state, contacts, templates, params)
-                unb = float(unb)
+            if ke_now < ke_threshold and done > 0:  # the last step's forces: no re-evaluation
+                unb = float(unb_last)
                 if unb < unbalanced_threshold:
                     consecutive += 1
                     if consecutive >= rest_checks:
                         info.reached_rest = True
-                        info.forces = cf_rest
+                        info.forces = cf_last
                 else:
                     consecutive = 0
             else:

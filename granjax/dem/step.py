@@ -187,8 +187,32 @@ def contact_forces(state: State, contacts: Contacts, templates, params: Params) 
     return _forces(state, contacts, templates, params, increment=False)[-1]
 
 
+def _unbalanced_ratio(f_c, state: State, templates, params: Params, cf: ContactForces):
+    """mean over free grains of |contact sum + gravity + external force| (no global or local
+    damping, which would hide an imbalance) / mean |F_c| over touching grain and wall
+    contacts; inf when nothing touches."""
+    m, _ = _masses(state, templates)
+    mobile = state.active & ~state.fixed
+    force = jnp.where(mobile[:, None], f_c + m[:, None] * params.gravity + state.f_ext, 0.0)
+    net = jnp.sqrt(jnp.sum(force**2, -1))
+    mean_net = jnp.sum(jnp.where(mobile, net, 0.0)) / jnp.maximum(jnp.sum(mobile), 1)
+    fc = jnp.sqrt(jnp.sum(cf.force**2, -1))
+    fw = jnp.sqrt(jnp.sum(cf.wall_force**2, -1))
+    n_c = jnp.sum(cf.touching) + jnp.sum(cf.wall_touching)
+    mean_c = (jnp.sum(jnp.where(cf.touching, fc, 0.0))
+              + jnp.sum(jnp.where(cf.wall_touching, fw, 0.0))) / jnp.maximum(n_c, 1)
+    return jnp.where(mean_c > 0, mean_net / jnp.where(mean_c > 0, mean_c, 1.0), jnp.inf)
+
+
 def step(state: State, contacts: Contacts, templates, params: Params):
     """Advance one time step (velocity Verlet); returns (state, contacts). Pure, jittable."""
+    return _step(state, contacts, templates, params)[:2]
+
+
+def _step(state: State, contacts: Contacts, templates, params: Params):
+    """`step`, also returning the step's (ContactForces, contact force sums [N, d]) at the new
+    positions (the run driver's rest check and final forces come from them; unused, they
+    are dead code under jit)."""
     dt = params.dt
     h = 0.5 * dt
     m, inertia = _masses(state, templates)
@@ -205,8 +229,9 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    force, torque, ft, wft, (n_nodes, n_walls, n_blocks, n_cover, n_wn), (nodes, wnodes), _ = _forces(
-        mid, contacts, templates, params, True)
+    f_c, t_c, ft, wft, (n_nodes, n_walls, n_blocks, n_cover, n_wn), (nodes, wnodes), cf = _forces(
+        mid, contacts, templates, params, True, contact_sums=True)
+    force, torque = _body_and_damping(f_c, t_c, mid, templates, params)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
     w1 = jnp.where(mob_w, w1, 0.0)
@@ -226,7 +251,7 @@ def step(state: State, contacts: Contacts, templates, params: Params):
         stale=contacts.stale | (moved > (0.5 * contacts.skin) ** 2))
     state = state.replace(x=x1, orientation=q1, v=v1, w=w1, force=force, torque=torque,
                           time=state.time + dt)
-    return state, contacts
+    return state, contacts, cf, f_c
 
 
 @jax.jit

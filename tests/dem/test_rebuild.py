@@ -80,7 +80,7 @@ def test_in_chunk_rebuilds_reproduce_the_host_rebuild_path():
     bp = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)
     c = bp.build(s, p)
     s = jax.jit(dem.refresh_forces)(s, c, tmpl, p)
-    s_dev, c_dev, done, _, _, rebuilt = run_mod._chunk_jit(s, c, tmpl, p, 600,
+    s_dev, c_dev, done, _, _, rebuilt, *_ = run_mod._chunk_jit(s, c, tmpl, p, 600,
                                                            bp.device_carry(), n=600)
     assert int(done) == 600 and int(rebuilt) >= 3  # the gas moved several skins
     bp2 = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)

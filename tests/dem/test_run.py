@@ -94,7 +94,7 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 1)
     s_bounded = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] > mid  # dropped, so compiled again
-    assert run_mod._chunk_jit._cache_size() <= 2 and run_mod._evaluate_jit._cache_size() <= 2
+    assert run_mod._chunk_jit._cache_size() <= 2
     np.testing.assert_array_equal(np.asarray(s_bounded.x), np.asarray(s_again.x))
 
 
