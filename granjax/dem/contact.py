@@ -500,6 +500,11 @@ def carry_history(new_pairs, old_pairs, old_ft, n):
     return jnp.where(hit[:, None], old_ft[pos], 0.0)
 
 
+#: jax-md's capacity multiplier for the cell and neighbour lists (`_neighbor_fns`,
+#: `BroadPhase._sized_list`).
+CELL_MULTIPLIER = 1.5
+
+
 @functools.lru_cache(maxsize=64)
 def _neighbor_fns(box: tuple, cutoff: float, x64: bool, period: tuple | None = None):
     """jax-md neighbour-list functions for a cell box, cutoff and period, cached: equal boxes
@@ -511,7 +516,8 @@ def _neighbor_fns(box: tuple, cutoff: float, x64: bool, period: tuple | None = N
 
     displacement = periodic_mod.displacement_fn(period)
     fns = partition.neighbor_list(displacement, jnp.asarray(box), cutoff, dr_threshold=0.0,
-                                  capacity_multiplier=1.5, format=partition.OrderedSparse)
+                                  capacity_multiplier=CELL_MULTIPLIER,
+                                  format=partition.OrderedSparse)
     return fns, jax.jit(fns.update), {}
 
 
@@ -643,17 +649,66 @@ class BroadPhase:
         v_min = float(np.min(np.asarray(self.templates.volume)))
         per_cell = int(math.ceil(1.5 * phi_max * self.cutoff ** d / v_min))
         dense = 0.5 * x.shape[0] * 1.5 * phi_max * (self.cutoff / float(np.mean(radius))) ** d
-        nbrs = self._fns.allocate(self._cell_pos(x), extra_capacity=per_cell)
-        # jax-md makes new (equivalent) cell-list functions at every allocation; reuse the
-        # first ones of this box so equal-capacity lists are equal pytrees (no retrace).
-        key = nbrs.cell_list_capacity
-        nbrs = dataclasses.replace(nbrs, cell_list_fn=cell_fns.setdefault(key, nbrs.cell_list_fn))
-        if nbrs.max_occupancy < dense:  # (extra_capacity pads cells and list alike, so not here)
-            # (a shifted reference position forces the update to rebuild at the new size)
-            nbrs = dataclasses.replace(nbrs, max_occupancy=int(math.ceil(dense)),
-                                       reference_position=nbrs.reference_position + self.cutoff)
-            nbrs = self._update(self._cell_pos(x), nbrs)
+        nbrs = self._sized_list(x, per_cell, dense, cell_fns)
+        if nbrs is None or bool(nbrs.did_buffer_overflow):  # jax-md's own allocation
+            nbrs = self._fns.allocate(self._cell_pos(x), extra_capacity=per_cell)
+            # jax-md makes new (equivalent) cell-list functions at every allocation; reuse the
+            # first ones of this box so equal-capacity lists are equal pytrees (no retrace).
+            key = nbrs.cell_list_capacity
+            nbrs = dataclasses.replace(nbrs,
+                                       cell_list_fn=cell_fns.setdefault(key, nbrs.cell_list_fn))
+            if nbrs.max_occupancy < dense:  # (extra_capacity pads cells and list alike)
+                # (a shifted reference position forces the update to rebuild at the new size)
+                nbrs = dataclasses.replace(nbrs, max_occupancy=int(math.ceil(dense)),
+                                           reference_position=nbrs.reference_position + self.cutoff)
+                nbrs = self._update(self._cell_pos(x), nbrs)
         self._nbrs = nbrs
+
+    def _sized_list(self, x, extra_capacity: int, dense: float, cell_fns: dict):
+        """The jax-md list of positions ``x`` (numpy), sized as jax-md's `allocate` sizes it,
+        at least ``dense`` pairs, without calling `allocate`.
+
+        `allocate` runs op by op (it reads its buffer sizes from the data), so every new
+        (N, cell box) compiled each of its ~60 primitives: ~2.5–3 s of a run's first build on
+        this CPU. Here the two sizes come from numpy on the host, computed as jax-md does:
+        the cell capacity (the fullest cell of jax-md's hash × the multiplier, + the extra
+        capacity) and the pair capacity (pairs within the cutoff, from a k-d tree with the
+        minimum image on periodic axes, × the multiplier, + N × the extra capacity). The
+        jitted update (compiled anyway) then fills a skeleton list whose reference positions
+        force a rebuild. None where jax-md would use no cell list (a periodic side of
+        exactly 3 cutoffs); the caller falls back to `allocate` then, and if the list
+        reports an overflow (a position on a cell edge hashed otherwise)."""
+        from jax_md import partition
+        from scipy.spatial import cKDTree
+
+        cell_pos = self._cell_pos(x)
+        pos = np.asarray(cell_pos, dtype=np.float64)
+        n, d = pos.shape
+        box = np.asarray(self._box, np.float64)
+        if not np.all(self.cutoff < box / 3.0):
+            return None
+        cells_per_side = np.floor(box / self.cutoff)
+        cell = np.mod((pos / (box / cells_per_side)).astype(np.int64),
+                      cells_per_side.astype(np.int64))
+        filling = np.unique(cell, axis=0, return_counts=True)[1].max()
+        cell_capacity = int(filling * CELL_MULTIPLIER) + int(extra_capacity)
+        # pairs i < j within the cutoff; a free axis gets a period no pair can wrap across
+        span = np.where(self._periodic_mask(d), box, pos.max(0) + 4.0 * self.cutoff + 1.0)
+        wrapped = np.mod(pos, span)
+        wrapped = np.where(wrapped >= span, 0.0, wrapped)
+        occupancy = len(cKDTree(wrapped, boxsize=span).query_pairs(self.cutoff,
+                                                                   output_type="ndarray"))
+        occ = min(int(occupancy * CELL_MULTIPLIER + n * extra_capacity), n * (n - 1) // 2)
+        occ = max(occ, int(math.ceil(dense)), 1)
+        if "cells" not in cell_fns:  # one cell-list function per box: equal pytrees
+            cell_fns["cells"] = partition.cell_list(self._box, self.cutoff, CELL_MULTIPLIER)
+        # (reference positions one cutoff away on every axis: < L/2 of any periodic side)
+        skeleton = partition.NeighborList(
+            idx=jnp.full((2, occ), n, jnp.int32), reference_position=cell_pos + self.cutoff,
+            error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
+            cell_list_capacity=cell_capacity, max_occupancy=occ, format=partition.OrderedSparse,
+            cell_size=self.cutoff, cell_list_fn=cell_fns["cells"], update_fn=self._fns.update)
+        return self._update(cell_pos, skeleton)
 
     def _cell_pos(self, x):
         """Positions for jax-md: x − lo, wrapped into [0, L) along the periodic axes."""
