@@ -2,6 +2,8 @@
 
 import importlib
 
+import pytest
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -188,3 +190,31 @@ def test_automatic_buffers_grow_together_and_by_the_measured_node_density():
     assert user.grow(101, 49, 39)
     assert (user.node_capacity, user.block_capacity, user.wall_capacity) == (
         int(np.ceil(1.5 * 101)) + 64, 50, 40)
+
+
+@pytest.mark.parametrize("dim, periodic", [(2, False), (3, True)])
+def test_host_sized_list_equals_jax_md_allocate(dim, periodic):
+    # `BroadPhase._sized_list` sizes jax-md's list with numpy on the host instead of calling
+    # jax-md's op-by-op `allocate`. With the same extra capacity and no dense-packing floor
+    # the sizes must be exactly allocate's (cell capacity: the fullest cell of jax-md's hash
+    # × 1.5 + extra; pair capacity: the pairs within the cutoff × 1.5 + N × extra, from a
+    # k-d tree with the minimum image on the periodic axis), and the list the same pairs.
+    from granjax.shape import sphere
+
+    rng = np.random.default_rng(3)
+    tmpl = disk(R, n_nodes=32) if dim == 2 else sphere(R, n_nodes=50)
+    n, length = 80, (20 if dim == 2 else 10) * R  # ~2–4 partners within the cutoff each
+    x = rng.uniform(0, length, (n, dim))  # a random gas (overlaps do not matter here)
+    p = dem.make_params(dim, dt=1e-5, k_n=1e6,
+                        period=(length,) + (None,) * (dim - 1) if periodic else None)
+    bp = dem.BroadPhase(tmpl, skin=0.2 * R, verbose=False)
+    bp._set_period(p, dim)
+    bp._allocate(x)  # the cell box and jax-md's functions
+    ours = bp._sized_list(x, 2, 0.0, {})
+    ref = bp._fns.allocate(bp._cell_pos(x), extra_capacity=2)
+    assert not bool(ours.did_buffer_overflow) and not bool(ref.did_buffer_overflow)
+    assert ours.cell_list_capacity == ref.cell_list_capacity
+    assert ours.max_occupancy == ref.max_occupancy
+    listed = lambda nb: {tuple(c) for c in np.asarray(nb.idx).T if c[0] < n}
+    assert listed(ours) == listed(ref)
+    assert len(listed(ours)) > n // 2  # enough pairs within the cutoff to mean something
