@@ -124,7 +124,7 @@ def unbalanced_force_ratio(state: State, contacts: Contacts, templates, params: 
     return _unbalanced_ratio(f_c, state, templates, params, cf)
 
 
-#: Compiled chunk / evaluation programs kept per process. Each compiled program holds ~1,000
+#: Compiled programs kept per process, per function (the chunk, the public evaluations). Each compiled program holds ~1,000
 #: memory mappings on the CPU backend (measured: a 3D settling run's process grew ~1k maps
 #: per chunk compile); a long run whose buffers grow many times, or many runs of different
 #: sizes in one process, would otherwise reach the kernel's limit (vm.max_map_count, 65,530
@@ -134,7 +134,8 @@ MAX_CACHED_PROGRAMS = 8
 
 
 def _bound_compile_cache() -> bool:
-    """Clear the chunk / evaluation compile caches if they hold more than MAX_CACHED_PROGRAMS."""
+    """Clear the chunk's and the public evaluations' compile caches where one holds more than
+    MAX_CACHED_PROGRAMS."""
     cleared = False
     for fn in (_chunk_jit, contact_forces, refresh_forces, energy):
         size = getattr(fn, "_cache_size", None)  # jax.jit's cache size (JAX >= 0.4.26)

@@ -362,7 +362,7 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).
     compile_s = max(0.0, chunk_times[0] - chunk_times[1]) if len(chunk_times) > 1 else float("nan")
-    # At rest the driver's last check evaluated the forces at this state (no extra compile).
+    # At rest the driver returns its last step's forces at this state (no extra compile).
     forces = info.forces if reached and info.forces is not None else dem.contact_forces(
         state, contacts, templates, params)
     return Packing(state=state, contacts=contacts, templates=templates, params=params, box=box,
