@@ -150,11 +150,17 @@ def _gj_case(case: dict) -> dict:
         return z
 
     st0 = start_state("lattice" if case["mode"] == "settle" else "rest")
-    # Setup: broad phase (jax-md), buffer sizing, force evaluation compile.
+    # Setup: broad phase (jax-md), buffer sizing and the initial force evaluation, which since
+    # session 12 is a dt = 0 step of the chunk program: the chunk compiles here. Its compile
+    # time is this call's time minus that of the same call again (warm: nothing compiles).
     t0 = time.perf_counter()
     c0_state, c0, info0 = dem.run(st0, tm, pr, n_steps=0, **run_kw)
     jax.block_until_ready(c0_state.force)
+    first_setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(dem.run(st0, tm, pr, n_steps=0, **run_kw)[0].force)
     out["setup_s"] = time.perf_counter() - t0
+    out["setup_compile_s"] = max(first_setup - out["setup_s"], 0.0)
     bp = info0.broad_phase
     out["initial"] = measure(c0_state, c0)
     # Warm-up: one chunk (compiles it), from the start state.
@@ -201,7 +207,8 @@ def _gj_case(case: dict) -> dict:
     out["cpu_per_step_s"] = out["cpu_s"] / max(out["steps"], 1)
     out["steps_per_s"] = 1.0 / tps
     out["grain_steps_per_s"] = n / tps
-    out["compile_s"] = max(out["first_chunk_s"] - CHUNK * tps, 0.0)
+    # the first timed chunk's excess over the steady rate (≈ 0 since session 12) + the setup's
+    out["compile_s"] = max(out["first_chunk_s"] - CHUNK * tps, 0.0) + out["setup_compile_s"]
     out["final"] = measure(final_state, final_c)
     pf = ys.packing_fraction(sc, np.asarray(final_state.x), np.asarray(final_state.orientation))
     out["final"]["phi"] = pf["phi"]
