@@ -61,16 +61,27 @@ def omega_cross(w, r):
 
 
 def _axis_rotation(q, lb, inertia, k: int, h):
-    """Exact free rotation about principal axis k for time h: update q and body-frame L."""
+    """Exact free rotation about principal axis k for time h: update q and body-frame L.
+
+    q ⊗ (cos φ/2, sin φ/2 e_k) written out per component (the other two components of the
+    half-angle quaternion are zero), so no array is built and updated index by index:
+    under `vmap` those index updates compiled to ~8 fusions per sub-rotation."""
     phi = h * lb[k] / inertia[k]
     c, s = jnp.cos(phi), jnp.sin(phi)
-    half = jnp.zeros(4).at[0].set(jnp.cos(0.5 * phi)).at[k + 1].set(jnp.sin(0.5 * phi))
-    q = quat_mul(q, half.astype(q.dtype))
+    ch, sh = jnp.cos(0.5 * phi), jnp.sin(0.5 * phi)
     i, j = (k + 1) % 3, (k + 2) % 3
+    w, vk, vi, vj = q[0], q[1 + k], q[1 + i], q[1 + j]
+    qn = [None] * 4
+    qn[0] = ch * w - sh * vk
+    qn[1 + k] = ch * vk + sh * w
+    qn[1 + i] = ch * vi + sh * vj
+    qn[1 + j] = ch * vj - sh * vi
     # The body turns by φ about e_k, so the fixed world L has body components rotated by −φ.
-    li = c * lb[i] + s * lb[j]
-    lj = -s * lb[i] + c * lb[j]
-    return q, lb.at[i].set(li).at[j].set(lj)
+    ln = [None] * 3
+    ln[k] = lb[k]
+    ln[i] = c * lb[i] + s * lb[j]
+    ln[j] = -s * lb[i] + c * lb[j]
+    return jnp.stack(qn), jnp.stack(ln)
 
 
 def free_rotation(q, w_body, inertia, dt):
