@@ -1,9 +1,9 @@
 """Where the step chunk's compile goes: its XLA fusions counted per source function.
 
 XLA on the CPU emits and optimises one LLVM function per fusion, so the number of fusions a
-piece of code lowers to is a guide to its share of the chunk's compile time (~14 s in 3D,
-~11 s in 2D for the `bench_compile.py` scenario on the 2-core CI machine, ~30 ms per
-fusion). The chunk (`granjax.dem.run._chunk_jit`, with the in-chunk list rebuild) is
+piece of code lowers to is a guide to its share of the chunk's compile time (trace, lower
+and compile: 13–20 s in 3D, 11–16 s in 2D for the `bench_compile.py` scenario on the
+2-core CI machine, ~30 ms per fusion). The chunk (`granjax.dem.run._chunk_jit`, with the in-chunk list rebuild) is
 compiled for `bench_compile.scenario`; each fusion of the optimised HLO is attributed, via
 its stack frame, to the innermost granjax (or jax-md) function that produced it. It is a
 guide, not a benchmark: fusions differ in size, and compile times are in `bench_compile.py`.
