@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from granjax.dem import laws
+from granjax.dem import _jaxmd, laws
 from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import cross, rotation_matrix
@@ -512,7 +512,7 @@ def _neighbor_fns(box: tuple, cutoff: float, x64: bool, period: tuple | None = N
     runs. The dict holds the cell-list functions of each cell capacity (see
     `BroadPhase._allocate`). The metric is free space, or the minimum image on the periodic
     axes of ``period`` (whose cell-box side is then the period itself)."""
-    from jax_md import partition
+    partition = _jaxmd.module("partition")
 
     displacement = periodic_mod.displacement_fn(period)
     fns = partition.neighbor_list(displacement, jnp.asarray(box), cutoff, dr_threshold=0.0,
@@ -678,8 +678,9 @@ class BroadPhase:
         force a rebuild. None where jax-md would use no cell list (a periodic side of
         exactly 3 cutoffs); the caller falls back to `allocate` then, and if the list
         reports an overflow (a position on a cell edge hashed otherwise)."""
-        from jax_md import partition
         from scipy.spatial import cKDTree
+
+        partition = _jaxmd.module("partition")
 
         cell_pos = self._cell_pos(x)
         pos = np.asarray(cell_pos, dtype=np.float64)

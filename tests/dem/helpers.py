@@ -10,32 +10,41 @@ from granjax import dem
 
 
 @partial(jax.jit, static_argnames=("n", "every"))
-def _scan(state, contacts, templates, params, n: int, every: int):
+def _scan(state, contacts, templates, params, limit, n: int, every: int):
+    """n steps (the first ``limit`` of them advance; the rest are skipped), recording every
+    ``every``-th state."""
     def inner(carry, _):
-        s, c = carry
-        return dem.step(s, c, templates, params), None
+        s, c, k = carry
+        s, c = jax.lax.cond(k < limit, lambda sc: dem.step(*sc, templates, params),
+                            lambda sc: sc, (s, c))
+        return (s, c, k + 1), None
 
     def outer(carry, _):
         carry, _ = jax.lax.scan(inner, carry, None, length=every)
-        s, c = carry
+        s, c, _ = carry
         return carry, (s.x, s.v, s.w, s.orientation, s.force, s.torque)
 
-    (s, c), traj = jax.lax.scan(outer, (state, contacts), None, length=n // every)
+    zero = jnp.zeros((), jnp.int32)
+    (s, c, _), traj = jax.lax.scan(outer, (state, contacts, zero), None, length=n // every)
     return s, c, traj
-
-
-_refresh = jax.jit(dem.refresh_forces)
 
 
 def simulate(state, templates, params, n, *, every=1, skin=None, capacity=None,
              node_capacity=None):
-    """Run n steps on one contact list; returns (state, contacts, traj dict of [n/every, ...])."""
+    """Run n steps on one contact list; returns (state, contacts, traj dict of [n/every, ...]).
+
+    The forces before the first step come from the same compiled program, run for one step
+    with dt = 0 (as `dem.run` does): positions, velocities and springs do not move, and a
+    test compiles one program instead of two (`refresh_forces` costs as much to compile as
+    a step)."""
     r = float(np.max(np.asarray(templates.radius)))
     bp = dem.BroadPhase(templates, skin=skin or r, capacity=capacity,
                         node_capacity=node_capacity, verbose=False)
     c = bp.build(state, params)
-    state = _refresh(state, c, templates, params)
-    s, c, traj = _scan(state, c, templates, params, n, every)
+    p0 = params.replace(dt=jnp.zeros_like(params.dt))
+    s0 = _scan(state, c, templates, p0, 1, n, every)[0]
+    state = state.replace(force=s0.force, torque=s0.torque)
+    s, c, traj = _scan(state, c, templates, params, n, n, every)
     # The fixed list must have stayed valid for the whole trajectory.
     assert not bool(c.overflow), "node buffer overflow in a test trajectory"
     assert not bool(c.stale), "a grain moved more than the skin allows in a test trajectory"
