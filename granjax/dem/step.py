@@ -116,8 +116,33 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     vj = state.v[jc] + omega_cross(w_world[jc], g.point - xj)
     inv_sum = inv_m[ic] + inv_m[jc]
     m_eff = jnp.where(inv_sum > 0, 1.0 / jnp.where(inv_sum > 0, inv_sum, 1.0), 0.0)
-    f_pair, ft, fn, fts = jax.vmap(lambda *a: laws.pair_law(*a, mu=params.mu, **law))(
-        g.f_el, g.k_eff, g.delta, vi - vj, m_eff, contacts.ft)
+    nw = params.walls.n_walls
+    if nw > 0:
+        wg = wall_phase(state, templates, params, contacts.wall_capacity,
+                        contacts.wall_node_capacity or None, contacts.wall_nodes)
+        vw = state.v[:, None, :] + omega_cross(
+            w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
+        m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
+    # One vmapped law for the grain pairs and the (grain, wall) pairs together: the law is
+    # the same per row but for μ, and one batch compiles to fewer fusions than two. Rows
+    # of different dtypes (float32 grains under float64 params) keep their own batches, so
+    # no row is computed at a promoted precision.
+    npair = pairs.shape[0]
+    law_rows = lambda *a: jax.vmap(lambda *r: laws.pair_law(*r[:-1], mu=r[-1], **law))(*a)
+    rows = [(g.f_el, g.k_eff, g.delta, vi - vj, m_eff, contacts.ft,
+             jnp.broadcast_to(params.mu, (npair,)))]
+    if nw > 0:
+        flat = lambda a: a.reshape((n * nw,) + a.shape[2:])
+        rows.append((flat(wg.f_el), flat(wg.k_eff), flat(wg.delta), flat(vw), flat(m_w),
+                     flat(contacts.wall_ft), jnp.broadcast_to(params.mu_wall, (n * nw,))))
+    if len(rows) == 2 and all(a.dtype == b.dtype for a, b in zip(*rows)):
+        outs = law_rows(*(jnp.concatenate(a) for a in zip(*rows)))
+        f_pair, ft, fn, fts = (a[:npair] for a in outs)
+        f_w, wft, fnw, _ = (a[npair:].reshape((n, nw) + a.shape[1:]) for a in outs)
+    else:
+        f_pair, ft, fn, fts = law_rows(*rows[0])
+        if nw > 0:
+            f_w, wft, fnw, _ = (a.reshape((n, nw) + a.shape[1:]) for a in law_rows(*rows[1]))
     f_pair = jnp.where(valid[:, None], f_pair, 0.0)
     extra = f_pair - g.f_el
     t_i = g.torque_i + cross(g.point - state.x[ic], extra)
@@ -130,16 +155,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
                 + jax.ops.segment_sum(fn, jc, num_segments=n))
 
     # grain–wall
-    nw = params.walls.n_walls
     if nw > 0:
-        wg = wall_phase(state, templates, params, contacts.wall_capacity,
-                        contacts.wall_node_capacity or None, contacts.wall_nodes)
-        vw = state.v[:, None, :] + omega_cross(
-            w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
-        m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
-        f_w, wft, fnw, _ = jax.vmap(jax.vmap(
-            lambda *a: laws.pair_law(*a, mu=params.mu_wall, **law)))(
-            wg.f_el, wg.k_eff, wg.delta, vw, m_w, contacts.wall_ft)
         t_w = wg.torque_i + cross(wg.point - state.x[:, None, :], f_w - wg.f_el)
         force = force + f_w.sum(1)
         torque = torque + t_w.sum(1)
