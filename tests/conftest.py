@@ -6,6 +6,7 @@ of the float32 default build their arrays with an explicit dtype.
 """
 
 import gc
+import os
 
 import jax
 import numpy as np
@@ -13,8 +14,22 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# No persistent compilation cache: JAX 0.10's CPU executable serialisation segfaulted in a
-# cache write (tests/packing, a 3D pluviation chunk) when the workers shared one (session 10).
+# A compilation cache on disk, shared by the xdist workers: a program that the other worker
+# (or this one, before `jax.clear_caches` below) already compiled is loaded instead of
+# compiled again. The key is the program, its compile options and the JAX version, so
+# results do not depend on the cache. Programs that compile in under a second are left
+# out (the disk round trip is not worth it). A maximum size makes JAX take a file lock
+# (the `filelock` package) around every read and write, so a worker never reads an entry
+# the other is still writing. GRANJAX_TEST_JAX_CACHE="" switches it off; another path moves
+# it. (Session 10's cache segfaulted in a write: that was before the memory-map bound
+# below, which the crash matched, and without the lock.)
+_CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
+                        os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                     ".pytest_cache", "jax"))
+if _CACHE:
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; enables the lock
 
 
 @pytest.fixture
