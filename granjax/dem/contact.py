@@ -739,7 +739,19 @@ class BroadPhase:
         self._nbrs = nbrs
         return nbrs.idx
 
-    def build(self, state, params, old: Contacts | None = None) -> Contacts:
+    def build(self, state, params, old: Contacts | None = None, *,
+              defer_lists: bool = False) -> Contacts:
+        """Fresh `Contacts` at ``state`` (tangential history carried over from ``old``).
+
+        ``defer_lists``: where a buffer is already sized (by the user, an earlier build or
+        a growth), its node list (`NodeList`, `WallList`) is not built here but left
+        unbuilt (``valid`` False, the needs 0), and the first step's narrow / wall phase
+        builds it in its own program (their `lax.cond` on a stale list). The lists and
+        needs are then those a build here would give, and no host program compiles for
+        them: `run` uses it for every build after the first, which spares each buffer
+        growth the host list programs (~4 s for the node list, ~3 s for the wall list
+        on this CPU). Buffers not sized yet are sized from lists built here, as without it.
+        """
         n = state.n_grains
         if self.domain is None and params.walls.n_walls:
             self.domain = wall_domain(params.walls)
@@ -803,7 +815,12 @@ class BroadPhase:
             self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
         wcap = int(min(self.wall_capacity, max(n_wall_slots, 1)))
         wall_nodes, n_wall_nodes = None, None
-        if w:
+        if w and defer_lists and self.wall_node_capacity is not None:
+            wall_nodes = _unbuilt(fresh_wall_list, state, self.templates, params.walls, margin,
+                                  skin=self.node_skin, capacity=wcap,
+                                  node_capacity=int(self.wall_node_capacity))
+            n_wall_nodes = wall_nodes.count
+        elif w:
             most = wcap * NODE_BLOCK[d]  # every node of every triple: cannot overflow
             wbuild = functools.partial(self._wall_list, state, self.templates, params.walls,
                                        margin, self.node_skin, capacity=wcap)
@@ -823,13 +840,19 @@ class BroadPhase:
                 wall_nodes = wbuild(node_capacity=k)
             n_wall_nodes = wall_nodes.count
         shift = None if period is None else pair_shift(state.x, pairs, period)
+        kw = dict(block_capacity=int(self.block_capacity),
+                  cover_capacity=int(self.cover_capacity), lip=lip)
+        deferred = defer_lists and self.node_capacity is not None
+        nodes = (_unbuilt(fresh_node_list, state, pairs, self.templates, margin, shift,
+                          skin=self.node_skin, node_capacity=int(self.node_capacity), **kw)
+                 if deferred else None)
         build = functools.partial(self._node_list, state, pairs, self.templates, margin, shift,
-                                  self.node_skin, block_capacity=int(self.block_capacity),
-                                  cover_capacity=int(self.cover_capacity), lip=lip)
+                                  self.node_skin, **kw)
         # Built as long as the cover buffer (it cannot overflow) and cut to node_capacity:
         # its first slots are the list of any shorter length (compacted in order), and the
         # builder compiles once per cover capacity, not once per list length as well.
-        nodes = build(node_capacity=int(self.cover_capacity))
+        if not deferred:
+            nodes = build(node_capacity=int(self.cover_capacity))
         if self.node_capacity is None:
             cnt = int(nodes.count)
             listed_per_block = (cnt / int(nodes.n_blocks)
@@ -838,7 +861,9 @@ class BroadPhase:
                                          int(math.ceil(listed_per_block * self.block_capacity))),
                                      int(self.cover_capacity))
         k = int(self.node_capacity)
-        if k <= int(self.cover_capacity):
+        if deferred:
+            pass  # (unbuilt at its length)
+        elif k <= int(self.cover_capacity):
             nodes = nodes.replace(slot=_cut(nodes.slot, k), node=_cut(nodes.node, k),
                                   good=_cut(nodes.good, k))
         else:  # a user-given list longer than the cover buffer
@@ -942,6 +967,22 @@ class BroadPhase:
             self.reallocations.append((k, old, new))
             setattr(self, attr[k], new)
         return True
+
+
+def _unbuilt(fresh, *args, **kw):
+    """The list ``fresh(*args, **kw)`` would build (`fresh_node_list`, `fresh_wall_list`;
+    ``skin`` and, for the node list, ``lip`` given by keyword), unbuilt: its leaves' shapes
+    and dtypes (`jax.eval_shape`: traced, not compiled) filled with zeros, so ``valid`` is
+    False and the needs 0, with the skin and the Lipschitz bound that the in-program
+    rebuild reads. Its pytree type equals a built list's, so a program compiled for one
+    serves the other."""
+    shapes = jax.eval_shape(functools.partial(fresh, **kw), *args)
+    out = jax.tree_util.tree_map(lambda sd: jnp.asarray(np.zeros(sd.shape, sd.dtype)), shapes)
+    out = out.replace(skin=jnp.asarray(np.asarray(kw["skin"], shapes.skin.dtype)))
+    if "lip" in kw:
+        lip = 0.0 if kw["lip"] is None else kw["lip"]
+        out = out.replace(lip=jnp.asarray(np.asarray(lip, shapes.lip.dtype)))
+    return out
 
 
 def _cut(a, k: int):

@@ -20,8 +20,11 @@ steps at a time, and between chunks
 
 A run compiles one program per (capacities, chunk length, dtype): the chunk. The
 forces before the first step (and the initial overlap check and buffer needs)
-come from the same program, run for one step with dt = 0. `TRACE_COUNT` counts
-the chunk's traces.
+come from the same program, run for one step with dt = 0. Every contact-list build
+whose buffers are already sized (all but a new broad phase's first) leaves the node
+and wall lists to the chunk's first step (``BroadPhase.build(defer_lists=True)``), so
+a buffer growth compiles the chunk and nothing else. `TRACE_COUNT` counts the
+chunk's traces.
 """
 
 from __future__ import annotations
@@ -248,7 +251,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
                                  block_capacity=block_capacity,
                                  cover_capacity=cover_capacity,
                                  wall_node_capacity=wall_node_capacity, verbose=verbose)
-    contacts = broad_phase.build(state, params, old=contacts)
+    contacts = broad_phase.build(state, params, old=contacts, defer_lists=True)
     # The forces at the start (the first half kick uses them), the initial overlap check and
     # the buffer needs: one step of the chunk program with dt = 0 (positions, velocities and
     # springs do not move; the returned contacts are dropped), so a run compiles one program.
@@ -259,7 +262,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         if not _grow_buffers(broad_phase, c0.n_nodes_needed, c0.n_walls_needed,
                              c0.n_blocks_needed, c0.n_cover_needed, c0.n_wall_nodes_needed):
             break
-        contacts = broad_phase.build(state, params, old=contacts)
+        contacts = broad_phase.build(state, params, old=contacts, defer_lists=True)
     if int(done0) != 1:
         raise RuntimeError("the initial force evaluation did not run on a fresh contact list "
                            f"(stale={bool(c0.stale)}, overflow={bool(c0.overflow)})")
@@ -279,7 +282,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         if _grow_buffers(broad_phase, c1.n_nodes_needed, c1.n_walls_needed,
                          c1.n_blocks_needed, c1.n_cover_needed, c1.n_wall_nodes_needed):
             # redo the chunk from its start state with the larger buffers
-            contacts = broad_phase.build(state, params, old=contacts)
+            contacts = broad_phase.build(state, params, old=contacts, defer_lists=True)
             info.redone_chunks += 1
             continue
         done = int(done)
@@ -294,7 +297,7 @@ def run(state: State, templates, params: Params, *, contacts: Contacts | None = 
         ke = np.asarray(ke)
         info.ke_history.extend(ke[:done].tolist())
         if bool(contacts.stale):  # a rebuild the chunk could not do (a buffer must grow)
-            contacts = broad_phase.build(state, params, old=contacts)
+            contacts = broad_phase.build(state, params, old=contacts, defer_lists=True)
             info.rebuilds += 1
         ke_now = float(ke[-1])  # the returned state's (no step after `done` moves anything)
         unb = None

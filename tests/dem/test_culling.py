@@ -375,7 +375,12 @@ def test_block_buffer_overflow_reallocates_and_matches(rng):
     kw = dict(n_steps=40, until_rest=False, chunk=40, check_dt=False, check_overlap=False,
               verbose=False)
     small = dem.run(s, tmpl, p, block_capacity=1, **kw)
-    big = dem.run(s, tmpl, p, **kw)
-    assert any(r[0] == "blocks" and r[1] == 1 for r in small[2].reallocations)
-    assert small[2].block_capacity > 1
+    info = small[2]
+    assert any(r[0] == "blocks" and r[1] == 1 for r in info.reallocations)
+    assert info.block_capacity > 1
+    # A run that never overflows, with the buffers the recovered run ended with (so the
+    # same compiled program: the comparison is of the recovery, not of two buffer sizes)
+    big = dem.run(s, tmpl, p, capacity=info.capacity, node_capacity=info.node_capacity,
+                  block_capacity=info.block_capacity, cover_capacity=info.cover_capacity, **kw)
+    assert big[2].reallocations == [] and big[2].redone_chunks == 0
     np.testing.assert_array_equal(np.asarray(small[0].x), np.asarray(big[0].x))

@@ -65,16 +65,22 @@ def test_collision_conserves_momentum(d, glancing):
 
 @jax.jit
 def _max_energy_error(s, c, tmpl, p, n_steps):
-    """max_t |E(t) − E(0)| over n_steps (traced: one compile for every dt)."""
+    """max_t |E(t) − E(0)| over n_steps (traced: one compile for every dt).
+
+    Iteration 0 runs with dt = 0: nothing moves and the steps evaluate the forces at the
+    initial state, which the first half kick of iteration 1 uses (as `dem.run` does), so
+    the test compiles one program instead of two (`refresh_forces` compiles as slowly as a
+    step)."""
     e0 = sum(dem.energy(s, c, tmpl, p))
 
-    def body(_, carry):
+    def body(i, carry):
         s, c, err = carry
-        s, c = jax.lax.fori_loop(0, 10, lambda _, sc: dem.step(*sc, tmpl, p), (s, c))
+        pi = p.replace(dt=jnp.where(i == 0, jnp.zeros_like(p.dt), p.dt))
+        s, c = jax.lax.fori_loop(0, 10, lambda _, sc: dem.step(*sc, tmpl, pi), (s, c))
         return s, c, jnp.maximum(err, jnp.abs(sum(dem.energy(s, c, tmpl, p)) - e0))
 
     # Energy sampled every 10 steps.
-    s, c, err = jax.lax.fori_loop(0, n_steps // 10, body, (s, c, jnp.zeros(())))
+    s, c, err = jax.lax.fori_loop(0, n_steps // 10 + 1, body, (s, c, jnp.zeros(())))
     return s, c, err / e0
 
 
@@ -87,7 +93,6 @@ def _box_energy(dt, n_steps):
                         walls=walls.box([-1.5 * R, 0.0], [5 * R, 10 * R]))
     bp = dem.BroadPhase(tmpl, skin=4 * R, node_capacity=600, verbose=False)
     c = bp.build(s, p)
-    s = jax.jit(dem.refresh_forces)(s, c, tmpl, p)
     s1, c1, err = _max_energy_error(s, c, tmpl, p, n_steps)
     assert not bool(c1.stale) and not bool(c1.overflow)
     # The disks must have collided with each other and the walls for the test to mean much.

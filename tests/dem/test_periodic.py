@@ -261,7 +261,10 @@ def test_laterally_periodic_deposition_settles_and_the_floor_carries_the_weight(
                         walls=walls.plane([0.0, 0.0], [0.0, 1.0]), period=(length, None))
     s1, c1, info = dem.run(s, tmpl, p, chunk=1000, max_steps=40000, verbose=False)
     assert info.reached_rest and info.steps < 40000
-    cf = jax.jit(dem.contact_forces)(s1, c1, tmpl, p)
+    # The forces of the run's last step, at the returned positions (`RunInfo.forces`; the
+    # rest check's ratio below comes from the same forces): no second program to compile.
+    # tests/dem/test_run.py checks `contact_forces` / `unbalanced_force_ratio` themselves.
+    cf = info.forces
     touching = np.asarray(cf.touching)
     shift = np.asarray(cf.shift)
     across = touching & (np.abs(shift[:, 0]) > 0)
@@ -269,7 +272,7 @@ def test_laterally_periodic_deposition_settles_and_the_floor_carries_the_weight(
     np.testing.assert_allclose(np.abs(shift[across, 0]), length, rtol=1e-15)
     # Global balance as in test_run's pile: the floor carries the weight up to the residual
     # net forces, whose sum is bounded by N · unb · mean|F_c| (unb < 0.01 at rest).
-    unb = float(jax.jit(dem.unbalanced_force_ratio)(s1, c1, tmpl, p))
+    unb = info.unbalanced_history[-1]
     assert unb < 0.01
     fc = np.concatenate([np.linalg.norm(np.asarray(cf.force), axis=-1)[touching],
                          np.linalg.norm(np.asarray(cf.wall_force), axis=-1)[

@@ -81,7 +81,11 @@ def test_in_chunk_rebuilds_reproduce_the_host_rebuild_path():
     s, tmpl, p = _gas(speed=0.5)
     bp = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)
     c = bp.build(s, p)
-    s = jax.jit(dem.refresh_forces)(s, c, tmpl, p)
+    # the forces before the first step from the same program run for one step with dt = 0,
+    # as `dem.run` does (nothing moves): one program to compile, not two
+    s0 = run_mod._chunk_jit(s, c, tmpl, p.replace(dt=jnp.zeros_like(p.dt)), 1,
+                            bp.device_carry(), n=600)[0]
+    s = s.replace(force=s0.force, torque=s0.torque)
     s_dev, c_dev, done, _, _, rebuilt, *_ = run_mod._chunk_jit(s, c, tmpl, p, 600,
                                                            bp.device_carry(), n=600)
     assert int(done) == 600 and int(rebuilt) >= 3  # the gas moved several skins

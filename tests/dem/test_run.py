@@ -48,6 +48,21 @@ def test_pile_reaches_rest(settled):
     # Global balance: the walls carry the pile's weight (floor + side-wall friction), up to
     # the residual net forces, whose sum is bounded by N · unb · mean|F_c|.
     cf = jax.jit(dem.contact_forces)(s, c, tmpl, p)
+    # A build that leaves its lists to the program that uses them (`defer_lists`, what `run`
+    # does once the buffers are sized) gives the same forces as lists built on the host,
+    # and the same program serves both (equal pytree types: one compile).
+    bp = info.broad_phase
+    host = bp.build(s, p, old=c)
+    deferred = bp.build(s, p, old=c, defer_lists=True)
+    assert not bool(deferred.nodes.valid) and not bool(deferred.wall_nodes.valid)
+    assert bool(host.nodes.valid) and bool(host.wall_nodes.valid)
+    before = dem.contact_forces._cache_size()
+    cf_host = dem.contact_forces(s, host, tmpl, p)
+    cf_def = dem.contact_forces(s, deferred, tmpl, p)
+    assert dem.contact_forces._cache_size() - before <= 1
+    for name in ("force", "wall_force", "grain_normal", "touching"):  # the same lists: exact
+        np.testing.assert_array_equal(np.asarray(getattr(cf_def, name)),
+                                      np.asarray(getattr(cf_host, name)), err_msg=name)
     wall_up = np.asarray(cf.wall_force)[..., 1].sum()
     fc = np.concatenate([np.linalg.norm(np.asarray(cf.force), axis=-1)[np.asarray(cf.touching)],
                          np.linalg.norm(np.asarray(cf.wall_force), axis=-1)[np.asarray(cf.wall_touching)]])
@@ -61,11 +76,24 @@ def test_pile_reaches_rest(settled):
 def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     s0, tmpl, p, (s_ref, _, info_ref) = settled
     before = run_mod.TRACE_COUNT["chunk"]
-    s1, c1, info = dem.run(s0, tmpl, p, chunk=1000, max_steps=40000, capacity=1,
-                           node_capacity=4, verbose=False)
+    bp = dem.BroadPhase(tmpl, skin=0.2 * R, capacity=1, node_capacity=4, verbose=False)
+    host_lists = {"nodes": 0, "walls": 0}  # host-side list builds (each a program to compile)
+
+    def counted(kind, fn):
+        def call(*a, **k):
+            host_lists[kind] += 1
+            return fn(*a, **k)
+        return call
+
+    bp._node_list = counted("nodes", bp._node_list)
+    bp._wall_list = counted("walls", bp._wall_list)
+    s1, c1, info = dem.run(s0, tmpl, p, chunk=1000, max_steps=40000, broad_phase=bp)
     kinds = [r[0] for r in info.reallocations]
     assert "pairs" in kinds and "nodes" in kinds  # both overflows happened, loudly recorded
     assert info.redone_chunks >= 1
+    # Only the first build sized a list on the host (the wall list; the node list's size was
+    # given); every rebuild after a growth left both to the chunk (`defer_lists`).
+    assert host_lists == {"nodes": 0, "walls": 1}
     # One trace per (pair, node, block and wall capacity, neighbour-list) combination:
     # the initial one plus one per recorded reallocation at most (static shapes and the
     # jax-md list's cell box; nothing else retraces).
@@ -111,7 +139,7 @@ def test_removal_without_recompiling(settled):
     assert run_mod.TRACE_COUNT["chunk"] == before  # same shapes: nothing recompiled
     assert info3.reached_rest
     np.testing.assert_array_equal(np.asarray(s3.x)[top], np.asarray(s.x)[top])  # frozen
-    cf = jax.jit(dem.contact_forces)(s3, c3, tmpl, p)
+    cf = info3.forces  # the last step's forces at the returned state (no second program)
     pairs = np.asarray(cf.pairs)[np.asarray(cf.touching)]
     assert top not in pairs  # a removed grain touches nothing
     m = float(tmpl.mass[0])

@@ -51,14 +51,31 @@ def test_bad_setups_are_clear_errors():
         gas_state(tpl, [3], Pluviation(), seed=0)
 
 
-def test_resume_from_checkpoint_equals_uninterrupted_run():
-    tpl = _templates()
-    setup = Pluviation(box_height=None, box_width=16.0, per_row=5, spacing=3.0, speed=5.0,
-                       max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8)
+@pytest.fixture(scope="module")
+def resumable():
+    """The packing job's config of a small two-shape pluviation, its templates and setup, an
+    uninterrupted 900-step run, and the checkpoints of a run stopped at 600 steps. The
+    resume tests below share them (and so the compiled programs of these shapes)."""
+    from granjax.packing import job as J
+
+    cfg = J.PackingConfig(
+        shapes=(J.PackingShape("disk", {"radius": 0.8, "n_nodes": 32}, 6),
+                J.PackingShape("ellipse", {"a": 1.0, "b": 0.6, "n_nodes": 32}, 6)),
+        setup=J.SetupConfig(box_height=None, box_width=16.0, per_row=5, spacing=3.0, speed=5.0,
+                            max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8))
+    tpl = J._templates(cfg, "")
+    setup = J._setup(cfg, tpl.dim)
     full = pluviate(tpl, [6, 6], seed=1, setup=setup)
     saved: list[PluviationCheckpoint] = []
     partial = Pluviation(**{**setup.__dict__, "max_steps": 600})
     pluviate(tpl, [6, 6], seed=1, setup=partial, on_checkpoint=saved.append)
+    return cfg, tpl, setup, full, saved
+
+
+def test_resume_from_checkpoint_equals_uninterrupted_run(resumable):
+    _, tpl, setup, full, saved = resumable
+    # the job's shapes are the library's (the job adds nothing to the templates)
+    np.testing.assert_array_equal(np.asarray(tpl.phi), np.asarray(_templates().phi))
     assert [int(c.steps) for c in saved] == [300, 600]
     resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=saved[-1])
     assert resumed.steps == full.steps == 900
@@ -101,31 +118,24 @@ def test_small_packing_settles_and_measures(tmp_path):
     assert (run.path / "plots/rve_study.png").exists()
 
 
-def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path):
+def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path, resumable):
     # The packing job's on-disk checkpoint (npz of the pytree leaves, including the
     # empty bond slot and the static capacities) must resume bit-identically.
-    import dataclasses
-
     from granjax.io.results import RunFolder
     from granjax.packing import job as J
 
-    cfg = J.PackingConfig(
-        shapes=(J.PackingShape("disk", {"radius": 0.8, "n_nodes": 32}, 8),),
-        setup=J.SetupConfig(per_row=4, spacing=3.0, box_width=12.0, box_height=None, speed=2.0,
-                            k_n=1e8, max_steps=400, checkpoint_every=200, chunk=100))
-    tpl = J._templates(cfg, "")
-    setup = J._setup(cfg, 2)
+    cfg, tpl, setup, full, saved = resumable
     run = RunFolder(tmp_path)
     run.checkpoint_dir.mkdir(parents=True)
-    full = pluviate(tpl, [8], seed=0, setup=setup)
-    saved = []
-    pluviate(tpl, [8], seed=0, setup=dataclasses.replace(setup, max_steps=200),
-             on_checkpoint=saved.append)
-    J._save_checkpoint(run, 0, saved[-1])
+    J._save_checkpoint(run, 0, saved[0])  # the one at 300 steps
     ck = J._load_checkpoint(run, 0, J._like(tpl, cfg, setup))
-    assert int(ck.steps) == 200 and ck.capacity == saved[-1].capacity
-    resumed = pluviate(tpl, [8], seed=0, setup=setup, resume=ck)
+    assert int(ck.steps) == 300 and ck.capacity == saved[0].capacity
+    assert (ck.node_capacity, ck.cover_capacity, ck.block_capacity, ck.wall_capacity) == (
+        saved[0].node_capacity, saved[0].cover_capacity, saved[0].block_capacity,
+        saved[0].wall_capacity)
+    resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=ck)
     np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
+    np.testing.assert_array_equal(np.asarray(resumed.contacts.ft), np.asarray(full.contacts.ft))
 
 
 @pytest.mark.slow
