@@ -22,7 +22,7 @@ jax.config.update("jax_enable_x64", True)
 # (the `filelock` package) around every read and write, so a worker never reads an entry
 # the other is still writing. GRANJAX_TEST_JAX_CACHE="" switches it off; another path moves
 # it. (Session 10's cache segfaulted in a write: that was before the memory-map bound
-# below, which the crash matched, and without the lock.)
+# below, probably the same limit, and without the lock.)
 _CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
                         os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                      ".pytest_cache", "jax"))

@@ -20,10 +20,11 @@ steps at a time, and between chunks
 
 A run compiles one program per (capacities, chunk length, dtype): the chunk. The
 forces before the first step (and the initial overlap check and buffer needs)
-come from the same program, run for one step with dt = 0. Every contact-list build
-whose buffers are already sized (all but a new broad phase's first) leaves the node
-and wall lists to the chunk's first step (``BroadPhase.build(defer_lists=True)``), so
-a buffer growth compiles the chunk and nothing else. `TRACE_COUNT` counts the
+come from the same program, run for one step with dt = 0. A contact-list build leaves
+the node and wall lists whose buffers are already sized (every build but a new broad
+phase's first, and that one too for the sizes the caller gave) to the chunk's first
+step (``BroadPhase.build(defer_lists=True)``), so a buffer growth compiles the chunk
+and nothing else. `TRACE_COUNT` counts the
 chunk's traces.
 """
 
