@@ -8,15 +8,19 @@ body-frame points (float32 and float64), in one command:
 * ``granjax lookup``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (the per-point
   form, used with the smooth interpolant);
 * ``granjax batched``: ``contact.phi_lookup_linear`` (structure of arrays: what the narrow
-  phase runs per culled-in node with the linear interpolant);
+  phase runs per culled-in node with the linear interpolant), *packed* as the narrow phase
+  evaluates it (corner table, Φ and ∇Φ written to one [N, 3] buffer like the C loop's) and
+  with *separate outputs* (Φ [N], ∇Φ [N, 2]: XLA gives each output its own fusion);
 * ``granjax narrow phase``: lookups per second inside a full node-law force evaluation
   (`contact.narrow_phase` on a dense 2D lattice of 900 disks), i.e. with the culling,
   compaction, frame transforms and segment sums around each lookup.
 
 XLA may use both cores for the vmapped lookup; the C loop is single-threaded, so the
-ratio is per process, not per core (stated in the output).
+ratio is per process, not per core (stated in the output). For a per-core ratio pin the
+command to one core:
 
     python benchmarks/bench_lookup.py [--points 1048576]
+    taskset -c 0 python benchmarks/bench_lookup.py
 """
 
 from __future__ import annotations
@@ -70,12 +74,15 @@ def build_c(tmp):
     return ctypes.CDLL(lib)
 
 
-def best_of(fn, repeat=5):
-    best = np.inf
+def best_of(fns, repeat=15):
+    """Best wall time of each of ``fns``, timed in interleaved rounds (a change in the
+    shared host's load then hits every candidate alike, not only the one timed then)."""
+    best = [np.inf] * len(fns)
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
     return best
 
 
@@ -103,29 +110,45 @@ def run(dtype: str, n_points: int, lib) -> dict:
     call_c = lambda: fn(ptr(phi), nx, ny, ct(ox), ct(oy), ct(h), ptr(y), ctypes.c_long(n_points),
                         ptr(out))
     call_c()
-    t_c = best_of(call_c)
 
     f = jax.jit(jax.vmap(lambda p: contact.phi_value_and_grad(tmpl, 0, p)))
     yj = jnp.asarray(y)
     t0 = time.perf_counter()
     val, grad = jax.block_until_ready(f(yj))
     t_compile = time.perf_counter() - t0
-    t_j = best_of(lambda: jax.block_until_ready(f(yj)))
     # same numbers (the interpolant is the same): a check that both loops do the same work
     tol = 1e-4 if dtype == "float32" else 1e-10
     err = float(np.max(np.abs(np.asarray(val) - out[:, 0])))
     gerr = float(np.max(np.abs(np.asarray(grad) - out[:, 1:])))
     if err > tol or gerr > 1e3 * tol:
         raise SystemExit(f"C and granjax lookups disagree: |ΔΦ| {err:.3g}, |Δ∇Φ| {gerr:.3g}")
-    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear)
+    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear):
+    # as there, with the corner table where `use_corner_table` picks it and Φ and ∇Φ packed
+    # into one buffer ([N, 3], the C loop's output), and as Φ [N] and ∇Φ [N, 2] returned
+    # separately (the form measured up to session 16: XLA computes each output in its own
+    # fusion, redoing the interpolation)
+    table = contact.corner_table(tmpl) if contact.use_corner_table(tmpl, n_points) else None
+
+    def packed(pts):
+        v, g = contact.phi_lookup_linear(tmpl, None, pts, table, columns=True)
+        return jnp.stack((v,) + g, -1)
+
+    fp = jax.jit(packed)
     fb = jax.jit(lambda pts: contact.phi_lookup_linear(tmpl, None, pts))
+    vp = np.asarray(jax.block_until_ready(fp(yj)))
     vb, gb = jax.block_until_ready(fb(yj))
-    if float(np.max(np.abs(np.asarray(vb) - out[:, 0]))) > tol:
+    if (float(np.max(np.abs(np.asarray(vb) - out[:, 0]))) > tol
+            or float(np.max(np.abs(vp[:, 0] - out[:, 0]))) > tol
+            or float(np.max(np.abs(vp[:, 1:] - out[:, 1:]))) > 1e3 * tol):
         raise SystemExit("C and granjax batched lookups disagree")
-    t_b = best_of(lambda: jax.block_until_ready(fb(yj)))
+    t_c, t_j, t_p, t_b = best_of([call_c, lambda: jax.block_until_ready(f(yj)),
+                                  lambda: jax.block_until_ready(fp(yj)),
+                                  lambda: jax.block_until_ready(fb(yj))])
     return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,
             "jax_per_s": n_points / t_j, "jax_compile_s": t_compile,
             "ratio": (n_points / t_j) / (n_points / t_c), "max_dphi": err,
+            "packed_per_s": n_points / t_p, "packed_ratio": t_c / t_p,
+            "table": table is not None,
             "batched_per_s": n_points / t_b, "batched_ratio": t_c / t_b}
 
 
@@ -148,7 +171,7 @@ def narrow(dtype: str, steps: int = 20) -> dict:
     c = dem.BroadPhase(tmpl, skin=0.2 * r, verbose=False).build(s, p)
     f = jax.jit(contact.narrow_phase)
     g = jax.block_until_ready(f(s, c, tmpl, p))
-    t = best_of(lambda: jax.block_until_ready(f(s, c, tmpl, p)))
+    t, = best_of([lambda: jax.block_until_ready(f(s, c, tmpl, p))])
     used = int(g.n_nodes)
     return {"dtype": dtype, "lookups_used": used, "buffer": c.node_capacity,
             "used_per_s": used / t, "buffer_per_s": c.node_capacity / t, "ms": 1e3 * t}
@@ -166,8 +189,11 @@ def main():
                 r = run(a.dtype, a.points, build_c(tmp))
             print(f"lookup {r['dtype']}: C loop {r['c_per_s']:.3g}/s (1 thread), granjax "
                   f"vmap {r['jax_per_s']:.3g}/s (compile {r['jax_compile_s']:.2f} s), granjax / C = "
-                  f"{r['ratio']:.2f}; batched (narrow phase) {r['batched_per_s']:.3g}/s, "
-                  f"/ C = {r['batched_ratio']:.2f}  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
+                  f"{r['ratio']:.2f}; batched, packed (the narrow phase's form"
+                  f"{', corner table' if r['table'] else ''}) {r['packed_per_s']:.3g}/s, "
+                  f"/ C = {r['packed_ratio']:.2f}; batched, separate outputs "
+                  f"{r['batched_per_s']:.3g}/s, / C = {r['batched_ratio']:.2f}  "
+                  f"[max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
         else:
             r = narrow(a.dtype)
             print(f"narrow phase {r['dtype']}: {r['ms']:.2f} ms per evaluation, "

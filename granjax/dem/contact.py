@@ -1397,7 +1397,15 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
             return ph, tuple(to_world(g))
 
         if cap >= EVALUATE_ONCE_MIN_NODES:
-            phi_s, n_c = _evaluate_once(count >= 0, world_lookup, y_s)
+            # packed into one [d + 1, S] buffer: one fusion computes Φ and the d normal
+            # columns together (returned as d + 1 arrays, XLA on the CPU gave each its own
+            # fusion, every one redoing the interpolation: 16 fusions in the branch, now 8)
+            def packed_lookup(y):
+                ph, g = world_lookup(y)
+                return jnp.stack((ph,) + g)
+
+            packed = _evaluate_once(count >= 0, packed_lookup, y_s)
+            phi_s, n_c = packed[0], tuple(packed[1:])
         else:
             phi_s, n_c = world_lookup(y_s)
     else:  # the point law needs the normal at one node per pair only (`to_world` there)
