@@ -10,7 +10,8 @@ checks nodes of both grains) and ``node`` (traction × node area, k_n mapped so 
 node carries KN; `yade_scenario.node_law_kn`). They are different models from YADE's
 master–slave contact (peer README §7), so φ and Z are compared within seed scatter only.
 
-What is printed, per case: time per step (wall), CPU time per step (all threads), steps/s,
+What is printed, per case: time per step (wall; granjax's dense cases: the median of
+``--repeat`` runs of the same steps from the same state, 3 by default), CPU time per step (all threads), steps/s,
 grain-steps/s, the ratio granjax/YADE, granjax compile time separately, pairs visited and
 contacts, node evaluations per second, and (settling) steps to rest, φ and Z.
 
@@ -169,14 +170,18 @@ def _gj_case(case: dict) -> dict:
     jax.block_until_ready(st_w.x)
     out["first_chunk_s"] = time.perf_counter() - t0
     if case["mode"] == "dense":
-        # Timed: S steps from the same exported rest state, buffers already sized.
+        # Timed: S steps from the same exported rest state, buffers already sized, repeated
+        # R times (the same work each time); the median run is reported, all are kept.
         s = case["steps"]
-        t0, c_0 = time.perf_counter(), time.process_time()
-        st1, c1, info1 = dem.run(st0, tm, pr, broad_phase=bp, n_steps=s, **run_kw)
-        jax.block_until_ready(st1.x)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c_0
+        samples = []
+        for _ in range(case.get("repeat", 1)):
+            t0, c_0 = time.perf_counter(), time.process_time()
+            st1, c1, info1 = dem.run(st0, tm, pr, broad_phase=bp, n_steps=s, **run_kw)
+            jax.block_until_ready(st1.x)
+            samples.append((time.perf_counter() - t0, time.process_time() - c_0))
+        wall, cpu = sorted(samples)[(len(samples) - 1) // 2]
         out.update(steps=info1.steps, wall_s=wall, cpu_s=cpu, rebuilds=info1.rebuilds,
-                   redone_chunks=info1.redone_chunks)
+                   redone_chunks=info1.redone_chunks, wall_samples=[w for w, _ in samples])
         final_state, final_c = st1, c1
     else:
         # Settling from the lattice: KE ratio < 1e-4 at 3 consecutive checks every 250 steps
@@ -246,6 +251,14 @@ def worker(spec: str) -> None:
         print("GJ_JSON " + json.dumps(res), flush=True)
 
 
+def _samples(r: dict) -> str:
+    """' (median of a, b, c)' ms/step for a case timed more than once, else ''."""
+    w = r.get("wall_samples", ())
+    if len(w) < 2:
+        return ""
+    return " (median of " + ", ".join(f"{1e3 * x / r['steps']:.3g}" for x in w) + ")"
+
+
 def run_granjax(dtype: str, cases: list, timeout: float) -> list:
     """Spawn one worker for ``dtype`` over ``cases``; returns their result dicts."""
     spec = json.dumps(dict(dtype=dtype, cases=cases))
@@ -260,8 +273,9 @@ def run_granjax(dtype: str, cases: list, timeout: float) -> list:
             r = json.loads(line.split(" ", 1)[1])
             print(f"# granjax {dtype} {r.get('shape', '?')} N={r.get('N', '?')} {r.get('law')} "
                   f"{r.get('mode')}: " + (r["error"][:200] if "error" in r else
-                  f"{1e3 * r['time_per_step_s']:.3g} ms/step, compile {r['compile_s']:.1f} s "
-                  f"+ setup {r['setup_s']:.1f} s"), flush=True)
+                  f"{1e3 * r['time_per_step_s']:.3g} ms/step"
+                  + _samples(r)
+                  + f", compile {r['compile_s']:.1f} s + setup {r['setup_s']:.1f} s"), flush=True)
     proc.wait()
     killed = not timer.is_alive()
     timer.cancel()
@@ -387,6 +401,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, nargs="+", default=[50, 100, 200], help="grain counts (dense)")
     ap.add_argument("--shapes", nargs="+", default=["sphere", "ellipsoid"])
     ap.add_argument("--steps", type=int, default=500, help="timed dense steps per case")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="granjax dense runs per case, from the same state; the median is "
+                         "reported (YADE runs once: its process start and setup dominate)")
     ap.add_argument("--cases", nargs="+", default=DEFAULT_CASES,
                     help="granjax variants LAW:DTYPE[:N,N,...] (no N list: every --n); each "
                          "costs one compile (~30-60 s on 2 cores) per shape and N")
@@ -413,6 +430,8 @@ def main() -> None:
         args.cases = QUICK_CASES
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if args.repeat < 1:
+        raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
     variants = []
     for spec in args.cases:
         parts = spec.split(":")
@@ -448,7 +467,8 @@ def main() -> None:
                       flush=True)
             for law, dt, ns in variants:
                 if n in ns:
-                    cases[dt].append(dict(file=f, law=law, mode="dense", steps=args.steps))
+                    cases[dt].append(dict(file=f, law=law, mode="dense", steps=args.steps,
+                                          repeat=args.repeat))
     if args.settle and args.settle != ["none"]:
         for shape in args.settle:
             f = state_file(shape, args.settle_n)

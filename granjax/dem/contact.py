@@ -969,14 +969,37 @@ class BroadPhase:
         return True
 
 
+#: `_unbuilt`'s list shapes by abstract signature: tracing the builder for them took ~0.27 s
+#: per list, twice at every `dem.run` call (2:1 ellipsoids, N = 100), for the same shapes.
+_UNBUILT_SHAPES: dict = {}
+
+
+def _abstract_key(fresh, args, kw):
+    """What the shapes of ``fresh(*args, **kw)`` depend on: the pytree structure (static
+    fields included), each leaf's type, shape and dtype, the keywords other than the
+    scalars ``skin`` and ``lip`` (their values set no shape; their types are kept), and
+    whether 64-bit types are on."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    sig = tuple((type(v), np.shape(v), str(getattr(v, "dtype", "")), getattr(v, "weak_type", None))
+                for v in leaves)
+    kws = tuple(sorted((k, type(v)) if k in ("skin", "lip") else (k, v) for k, v in kw.items()))
+    return fresh, treedef, sig, kws, bool(jax.config.jax_enable_x64)
+
+
 def _unbuilt(fresh, *args, **kw):
     """The list ``fresh(*args, **kw)`` would build (`fresh_node_list`, `fresh_wall_list`;
     ``skin`` and, for the node list, ``lip`` given by keyword), unbuilt: its leaves' shapes
-    and dtypes (`jax.eval_shape`: traced, not compiled) filled with zeros, so ``valid`` is
-    False and the needs 0, with the skin and the Lipschitz bound that the in-program
-    rebuild reads. Its pytree type equals a built list's, so a program compiled for one
-    serves the other."""
-    shapes = jax.eval_shape(functools.partial(fresh, **kw), *args)
+    and dtypes (`jax.eval_shape`: traced, not compiled, once per abstract signature) filled
+    with zeros, so ``valid`` is False and the needs 0, with the skin and the Lipschitz
+    bound that the in-program rebuild reads. Its pytree type equals a built list's, so a
+    program compiled for one serves the other."""
+    key = _abstract_key(fresh, args, kw)
+    shapes = _UNBUILT_SHAPES.get(key)
+    if shapes is None:
+        shapes = jax.eval_shape(functools.partial(fresh, **kw), *args)
+        if len(_UNBUILT_SHAPES) >= 64:  # bounded: a long study sees many buffer sizes
+            _UNBUILT_SHAPES.clear()
+        _UNBUILT_SHAPES[key] = shapes
     out = jax.tree_util.tree_map(lambda sd: jnp.asarray(np.zeros(sd.shape, sd.dtype)), shapes)
     out = out.replace(skin=jnp.asarray(np.asarray(kw["skin"], shapes.skin.dtype)))
     if "lip" in kw:

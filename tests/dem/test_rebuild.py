@@ -222,3 +222,34 @@ def test_host_sized_list_equals_jax_md_allocate(dim, periodic):
     listed = lambda nb: {tuple(c) for c in np.asarray(nb.idx).T if c[0] < n}
     assert listed(ours) == listed(ref)
     assert len(listed(ours)) > n // 2  # enough pairs within the cutoff to mean something
+
+
+def test_unbuilt_lists_reuse_their_traced_shapes_exactly():
+    # `_unbuilt` traces a list builder once per abstract signature and reuses the shapes.
+    # A reused entry must be exactly what tracing the builder again gives (pytree type,
+    # every leaf's shape and dtype), carry the skin and Lipschitz bound of *this* call, and
+    # a new capacity must give a new entry: exact checks, no tolerance.
+    s, tmpl, p = _gas()
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    c = bp.build(s, p)
+    s2 = s.replace(x=s.x + 0.1 * R)  # other values, same signature
+    kw = dict(block_capacity=c.block_capacity, cover_capacity=c.cover_capacity,
+              node_capacity=c.node_capacity)
+    args = lambda st: (st, c.pairs, tmpl, 0.0, None)
+    contact._UNBUILT_SHAPES.clear()
+    a = contact._unbuilt(contact.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
+    assert len(contact._UNBUILT_SHAPES) == 1
+    b = contact._unbuilt(contact.fresh_node_list, *args(s2), skin=0.2 * R, lip=2.0, **kw)
+    assert len(contact._UNBUILT_SHAPES) == 1  # reused
+    ref = jax.eval_shape(lambda st: contact.fresh_node_list(*args(st), skin=0.2 * R, lip=2.0,
+                                                            **kw), s2)
+    assert jax.tree.structure(b) == jax.tree.structure(ref)
+    for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(ref)):
+        assert (x.shape, x.dtype) == (y.shape, y.dtype)
+    as_dtype = lambda v, leaf: float(np.asarray(v, leaf.dtype))
+    assert float(a.skin) == as_dtype(0.1 * R, a.skin) and float(b.skin) == as_dtype(0.2 * R, b.skin)
+    assert float(a.lip) == 1.0 and float(b.lip) == 2.0
+    assert not bool(b.valid) and int(b.count) == 0
+    kw["node_capacity"] += 8
+    d = contact._unbuilt(contact.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
+    assert len(contact._UNBUILT_SHAPES) == 2 and d.slot.shape[0] == b.slot.shape[0] + 8
