@@ -171,7 +171,8 @@ def _gj_case(case: dict) -> dict:
     out["first_chunk_s"] = time.perf_counter() - t0
     if case["mode"] == "dense":
         # Timed: S steps from the same exported rest state, buffers already sized, repeated
-        # R times (the same work each time); the median run is reported, all are kept.
+        # R times (the same work each time); the median run is reported (the lower middle
+        # one for an even R), all are kept.
         s = case["steps"]
         samples = []
         for _ in range(case.get("repeat", 1)):
