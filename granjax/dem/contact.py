@@ -68,6 +68,28 @@ from granjax.shape.templates import NODE_BLOCK
 # per pair slot there (3D: 5.5–7.2 per pair, 1.25 pairs per slot; 2D hexagonal disks: 3.1).
 DENSE_FILL = {2: 1.2, 3: 0.6}
 BLOCKS_PER_PAIR = {2: 4, 3: 6}
+# The automatic node-level buffers (where the pair buffer is automatic too) get room from
+# the start for the packing a run may head for: every growth on the way recompiles the
+# chunk (~12 s each, 4-5 of them when settling YADE's 100 ellipsoids). With P the pair
+# slots of that packing (`_dense_pairs`), N grains and s = nodes per grain / GAS_REF_NODES:
+# blocks GAS_BLOCKS·√s·P, cover GAS_COVER·s·P, listed nodes GAS_NODES·s·√(P·N) (the node
+# list is evaluated every step; of the normalisers tried, between pairs in reach and
+# grains, this one fits round and elongated shapes alike), wall triples
+# GAS_WALLS·s^¾·N^((d-1)/d) (the grains on the packing's surface) and wall nodes
+# GAS_WALL_NODES·s^¼ per wall triple slot. Calibrated on rest states at the default skin
+# 0.2 r̄ (what they needed, in the same units): 3D, YADE's spheres and 2:1 ellipsoids,
+# N = 50…400, 402 and 1602 nodes: blocks 3.8–6.5, cover 5.6–20.5, nodes 10.0–19.7, walls
+# 27–35, wall nodes 0.33–0.73; 2D, granjax's own packings of 200 disks or 2:1 ellipses
+# (100 nodes) and of the quickstart's four shapes (64 and 128 nodes): blocks 2.5–3.4,
+# cover 11–15, nodes 16–19, walls 9.8–10.7, wall nodes 1.5–2.1. Flat-faced grains need
+# more (3D, YADE's boxes: cover 47, nodes 51, wall nodes 3.8, rounded boxes 30, 25, 1.7;
+# 2D, rounded squares: 18, 25, 3.8): their buffers grow on the way.
+GAS_REF_NODES = {2: 100, 3: 402}
+GAS_BLOCKS = {2: 4.0, 3: 8.0}
+GAS_COVER = {2: 18.0, 3: 24.0}
+GAS_NODES = {2: 21.0, 3: 20.0}
+GAS_WALLS = {2: 12.0, 3: 40.0}
+GAS_WALL_NODES = {2: 2.5, 3: 1.0}
 NODE_SKIN_FRACTION = 0.25  # node-list margin / pair skin (see BroadPhase)
 #: Node buffers from this size up evaluate the node law's lookup once (`_evaluate_once`):
 #: the conditional adds ~1 s to each compile (2D, 4 disks: a step 4.4 → 5.1 s), the
@@ -582,6 +604,7 @@ class BroadPhase:
         self.domain = None if domain is None else (np.asarray(domain[0], float),
                                                    np.asarray(domain[1], float))
         self.reallocations = []
+        self._gas = None  # `_gas_sizes` of the first build (automatic pair buffer only)
         self.period = None
         self.origin = None
         self._periodic_set = False
@@ -767,7 +790,10 @@ class BroadPhase:
             dense = self._dense_pairs(state)
             if cap < 0.5 * dense:  # a gas now: room for the packing it may become
                 cap = dense
+            # and the automatic node-level buffers get room for that packing too
+            self._gas = self._gas_sizes(state, dense)
             self.capacity = cap
+        gas = self._gas or {}
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
                                     period=period)
         if int(needed) > cap:
@@ -800,19 +826,21 @@ class BroadPhase:
                 state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period))
             if self.block_capacity is None:
                 self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
-                                          BLOCKS_PER_PAIR[d] * cap)
+                                          BLOCKS_PER_PAIR[d] * cap, gas.get("blocks", 0))
             if self.cover_capacity is None:
                 # nodes per block in reach are a property of the shapes: measured now where
                 # enough blocks are in reach, else learned at the first overflow (`grow`)
                 per_block = cnt / n_blk if n_blk >= 0.1 * self.block_capacity else 0.0
                 self.cover_capacity = max(int(math.ceil(1.5 * cnt)) + 64, 128,
-                                          int(math.ceil(per_block * self.block_capacity)))
+                                          int(math.ceil(per_block * self.block_capacity)),
+                                          gas.get("cover", 0))
         n_wall_slots = n * w * -(-self.templates.max_nodes // NODE_BLOCK[state.dim])
         if self.wall_capacity is None:
             # (grain, wall, node block) triples within reach now or after a skin's motion,
             # with room to grow
             cnt = int(self._count_walls(state, self.templates, params.walls, margin + self.skin))
-            self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64))
+            self.wall_capacity = max(int(math.ceil(1.5 * cnt)) + 16, min(n_wall_slots, 64),
+                                     min(gas.get("walls", 0), n_wall_slots))
         wcap = int(min(self.wall_capacity, max(n_wall_slots, 1)))
         wall_nodes, n_wall_nodes = None, None
         if w and defer_lists and self.wall_node_capacity is not None:
@@ -828,8 +856,11 @@ class BroadPhase:
             if self.wall_node_capacity is None:
                 # room for 1.5 × the nodes within reach now, and at least 2 per triple slot
                 # (a settling run's wall contacts deepen and spread; measured on YADE's dense
-                # 2:1 ellipsoids: 1.2 listed nodes per triple within reach)
-                k = min(max(int(math.ceil(1.5 * int(wall_nodes.count))) + 64, 2 * wcap), most)
+                # 2:1 ellipsoids: 1.2 listed nodes per triple within reach); a gas, whose
+                # triple slots are sized for its packing already: GAS_WALL_NODES per slot
+                per_slot = gas.get("wall_nodes_per_triple", 2.0)
+                k = min(max(int(math.ceil(1.5 * int(wall_nodes.count))) + 64,
+                            int(math.ceil(per_slot * wcap))), most)
                 self.wall_node_capacity = k
             k = int(self.wall_node_capacity)
             if k <= most:
@@ -858,7 +889,8 @@ class BroadPhase:
             listed_per_block = (cnt / int(nodes.n_blocks)
                                 if int(nodes.n_blocks) >= 0.1 * self.block_capacity else 0.0)
             self.node_capacity = min(max(int(math.ceil(1.5 * cnt)) + 64, 128,
-                                         int(math.ceil(listed_per_block * self.block_capacity))),
+                                         int(math.ceil(listed_per_block * self.block_capacity)),
+                                         gas.get("nodes", 0)),
                                      int(self.cover_capacity))
         k = int(self.node_capacity)
         if deferred:
@@ -911,6 +943,21 @@ class BroadPhase:
         ball = math.pi * (2 * r + self.skin) ** 2 if d == 2 else \
             4.0 / 3.0 * math.pi * (2 * r + self.skin) ** 3
         return int(math.ceil(0.5 * n * DENSE_FILL[d] * ball / v))
+
+    def _gas_sizes(self, state, cap: int) -> dict:
+        """Node-level buffer sizes for the packing a run may head for (``GAS_*``; ``cap``: that
+        packing's pair slots, `_dense_pairs`): floors of the automatic buffers at the first
+        build."""
+        d = state.dim
+        act = np.asarray(state.active, bool)
+        n = max(int(act.sum()), 1)
+        per_grain = np.asarray(self.templates.node_mask).sum(-1)[np.asarray(state.template)[act]]
+        s = float(np.mean(per_grain)) / GAS_REF_NODES[d] if per_grain.size else 1.0
+        return {"blocks": int(math.ceil(GAS_BLOCKS[d] * math.sqrt(s) * cap)),
+                "cover": int(math.ceil(GAS_COVER[d] * s * cap)),
+                "nodes": int(math.ceil(GAS_NODES[d] * s * math.sqrt(cap * n))),
+                "walls": int(math.ceil(GAS_WALLS[d] * s ** 0.75 * n ** ((d - 1) / d))),
+                "wall_nodes_per_triple": GAS_WALL_NODES[d] * s ** 0.25}
 
     def _scale_auto(self, factor: float) -> None:
         """The pair list grew by ``factor``: grow the automatic narrow-phase buffers with it

@@ -283,26 +283,11 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     if resume is None:
         state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
         contacts, steps = None, 0
-        # A settled packing has ~Z/2 + skin neighbours per grain (2D: ≤ 3 pairs,
-        # 3D: ≤ 7) and ~10–15 nodes per pair that pass the cover test (24 leaves room); the
-        # level-set test lists as many for round grains (fewer for elongated ones, whose
-        # list is then longer than it needs to be); starting there avoids the
-        # growth-and-recompile steps of the engine's loud overflow recovery.
-        n = int(np.sum(counts))
-        capacity = (3 if setup.dim == 2 else 8) * n + 16
-        cover_capacity = node_capacity = 24 * capacity
-        # node blocks within reach of a partner: ~3–4 per direction of a touching pair in 2D
-        # (8-node blocks), ~6 in 3D (16-node blocks), fewer for pairs in the skin only
-        block_capacity = (8 if setup.dim == 2 else 14) * capacity
-        # Grains along the walls of the settled packing: the floor and the two (3D: four)
-        # side walls up to the packing's height, ~one per grain diameter (×1.5 room).
-        r_min = float(np.min(np.asarray(templates.radius)[np.asarray(counts) > 0]))
-        per_wall = setup.box_width / (2 * r_min)
-        # The wall phase's buffer holds (grain, wall, node block) triples: ~3 blocks of a disk
-        # and ~9 of a sphere lie within their own radius of the wall they rest on.
-        wall_pairs = 1.5 * (per_wall ** (setup.dim - 1)) * (1 + 2 * (setup.dim - 1))
-        wall_capacity = int((3 if setup.dim == 2 else 9) * wall_pairs) + 16
-        wall_node_capacity = None  # sized from the wall triples (BroadPhase)
+        # Every buffer automatic: the engine sizes them for the packing the gas heads for
+        # (`granjax.dem.contact`, DENSE_FILL and GAS_*), which spares the run the
+        # growth-and-recompile steps of its loud overflow recovery.
+        capacity = node_capacity = cover_capacity = block_capacity = None
+        wall_capacity = wall_node_capacity = None
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)

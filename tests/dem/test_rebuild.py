@@ -167,6 +167,22 @@ def test_automatic_buffers_of_a_gas_have_room_for_its_packing():
                .build(s_packed, p).n_pairs_needed)
     assert int(gas.n_pairs_needed) < need <= gas.capacity
     assert gas.block_capacity >= contact.BLOCKS_PER_PAIR[2] * gas.capacity
+    # The node-level buffers too (`BroadPhase._gas_sizes`): every block, cover node, listed
+    # node, wall triple and wall node the packing needs fits the gas's buffers (each
+    # growth on the way would recompile the chunk). The packing, shifted onto the floor
+    # and against the left wall, touches two walls. Room at most 4 × the need: the
+    # estimates are calibrated with 1.0–2.5 × room on rest states (contact.GAS_*), and a
+    # buffer is also evaluated every step, so room beyond that is cost.
+    on_walls = s_packed.replace(x=s_packed.x + jnp.asarray([-0.6 * R, -1.3 * R]))
+    packed = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(on_walls, p)
+    reach = contact.SOFT_MARGIN * float(p.smooth_eps) + 0.5 * R  # as the build counts them
+    walls_need = int(jax.jit(contact.count_wall_candidates)(on_walls, tmpl, p.walls, reach))
+    for need, room in ((packed.n_blocks_needed, gas.block_capacity),
+                       (packed.n_cover_needed, gas.cover_capacity),
+                       (packed.n_nodes_needed, gas.node_capacity),
+                       (walls_need, gas.wall_capacity),
+                       (packed.n_wall_nodes_needed, gas.wall_node_capacity)):
+        assert 0 < int(need) <= room <= 4 * int(need), (int(need), room)
     room = int(gas.n_pairs_needed) + 3  # < the dense estimate: kept as given
     assert dem.BroadPhase(tmpl, skin=0.5 * R, capacity=room, verbose=False).build(
         s, p).capacity == room < gas.capacity
