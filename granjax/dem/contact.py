@@ -84,6 +84,11 @@ BLOCKS_PER_PAIR = {2: 4, 3: 6}
 # cover 11–15, nodes 16–19, walls 9.8–10.7, wall nodes 1.5–2.1. Flat-faced grains need
 # more (3D, YADE's boxes: cover 47, nodes 51, wall nodes 3.8, rounded boxes 30, 25, 1.7;
 # 2D, rounded squares: 18, 25, 3.8): their buffers grow on the way.
+# The floors apply to a gas at the node level: fewer node blocks in reach than
+# GAS_BLOCK_FILL × the block floor (the rest states above: 0.52–1.04; YADE's lattice
+# starts: spheres 0.30, ellipsoids 0.0003; pluviation's gases: 0). A denser state sizes its
+# buffers from what it needs now, as before.
+GAS_BLOCK_FILL = 0.4
 GAS_REF_NODES = {2: 100, 3: 402}
 GAS_BLOCKS = {2: 4.0, 3: 8.0}
 GAS_COVER = {2: 18.0, 3: 24.0}
@@ -604,7 +609,7 @@ class BroadPhase:
         self.domain = None if domain is None else (np.asarray(domain[0], float),
                                                    np.asarray(domain[1], float))
         self.reallocations = []
-        self._gas = None  # `_gas_sizes` of the first build (automatic pair buffer only)
+        self._gas = None  # `_gas_sizes` where the first build found a gas (automatic buffers)
         self.period = None
         self.origin = None
         self._periodic_set = False
@@ -790,10 +795,10 @@ class BroadPhase:
             dense = self._dense_pairs(state)
             if cap < 0.5 * dense:  # a gas now: room for the packing it may become
                 cap = dense
-            # and the automatic node-level buffers get room for that packing too
+            # the floors of the automatic node-level buffers for that packing (a gas only)
             self._gas = self._gas_sizes(state, dense)
             self.capacity = cap
-        gas = self._gas or {}
+        gas = {}
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
                                     period=period)
         if int(needed) > cap:
@@ -824,6 +829,10 @@ class BroadPhase:
         if self.cover_capacity is None or self.block_capacity is None:
             n_blk, cnt = (int(v) for v in self._count_nodes(
                 state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period))
+            if self._gas is not None and n_blk < GAS_BLOCK_FILL * self._gas["blocks"]:
+                gas = self._gas  # a gas at the node level: room for its packing
+            else:
+                self._gas = None  # dense enough to size every buffer from what it needs now
             if self.block_capacity is None:
                 self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
                                           BLOCKS_PER_PAIR[d] * cap, gas.get("blocks", 0))

@@ -174,7 +174,10 @@ def test_automatic_buffers_of_a_gas_have_room_for_its_packing():
     # estimates are calibrated with 1.0–2.5 × room on rest states (contact.GAS_*), and a
     # buffer is also evaluated every step, so room beyond that is cost.
     on_walls = s_packed.replace(x=s_packed.x + jnp.asarray([-0.6 * R, -1.3 * R]))
-    packed = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(on_walls, p)
+    bp_packed = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
+    packed = bp_packed.build(on_walls, p)
+    # the gas is one at the node level (floors), the packing is not (sized from its needs)
+    assert bp._gas is not None and bp_packed._gas is None
     reach = contact.SOFT_MARGIN * float(p.smooth_eps) + 0.5 * R  # as the build counts them
     walls_need = int(jax.jit(contact.count_wall_candidates)(on_walls, tmpl, p.walls, reach))
     for need, room in ((packed.n_blocks_needed, gas.block_capacity),
