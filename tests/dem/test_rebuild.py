@@ -170,9 +170,10 @@ def test_automatic_buffers_of_a_gas_have_room_for_its_packing():
     # The node-level buffers too (`BroadPhase._gas_sizes`): every block, cover node, listed
     # node, wall triple and wall node the packing needs fits the gas's buffers (each
     # growth on the way would recompile the chunk). The packing, shifted onto the floor
-    # and against the left wall, touches two walls. Room at most 4 × the need: the
-    # estimates are calibrated with 1.0–2.5 × room on rest states (contact.GAS_*), and a
-    # buffer is also evaluated every step, so room beyond that is cost.
+    # and against the left wall, touches two walls. Room at most 4 × the need: the 2D
+    # constants (contact.GAS_*) leave 1.1–1.7 × room on their calibration's rest states,
+    # this small packing adds the fixed minimums (64 wall triples), and a buffer is also
+    # evaluated every step, so room beyond that is cost.
     on_walls = s_packed.replace(x=s_packed.x + jnp.asarray([-0.6 * R, -1.3 * R]))
     bp_packed = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     packed = bp_packed.build(on_walls, p)
