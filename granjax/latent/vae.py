@@ -41,6 +41,7 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 __all__ = ["VAE", "VAEConfig", "CPU_CONFIG", "THESIS_CONFIG", "abstract_vae", "count_params", "decode",
@@ -77,13 +78,28 @@ CPU_CONFIG = VAEConfig(widths=(8, 16, 32, 64, 128), hidden=256, latent_dim=20)
 """Same layers with widths ÷ 8 (about 1/64 of the thesis model's multiply-adds and weights)."""
 
 
+_LECUN_NORMAL = nnx.initializers.lecun_normal()
+
+
+def conv_kernel_init(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jax.Array:
+    """Flax's default kernel initializer (LeCun normal: truncated normal, variance 1 / fan-in)
+    for a convolution kernel [*window, in, out], drawn as the [prod(window)·in, out] matrix
+    and reshaped: the same fan-in, the same random bits in the same row-major order, hence
+    the same values (tested). XLA's CPU compiler takes seconds for JAX's threefry random bits
+    over a 4-D shape (1.8 s for [4, 4, 8, 8], 4.2 s for [4, 4, 8, 16]) and ~0.3 s over a
+    2-D one, so building the VAE went from ~30 s of compiles to a few."""
+    shape = tuple(int(v) for v in shape)
+    return _LECUN_NORMAL(key, (int(np.prod(shape[:-1])), shape[-1]), dtype).reshape(shape)
+
+
 class Encoder(nnx.Module):
     """Image [B, 64, 64] → (μ [B, d], log σ² [B, d]) (Table 5.2)."""
 
     def __init__(self, config: VAEConfig, *, rngs: nnx.Rngs):
         chans = (1,) + config.widths
         self.convs = nnx.List([
-            nnx.Conv(cin, cout, kernel_size=(4, 4), strides=(2, 2), padding=((2, 2), (2, 2)), rngs=rngs)
+            nnx.Conv(cin, cout, kernel_size=(4, 4), strides=(2, 2), padding=((2, 2), (2, 2)),
+                      kernel_init=conv_kernel_init, rngs=rngs)
             for cin, cout in zip(chans[:-1], chans[1:])])
         self.hidden = nnx.Linear(config.widths[-1], config.hidden, rngs=rngs)
         self.mu = nnx.Linear(config.hidden, config.latent_dim, rngs=rngs)
@@ -112,9 +128,11 @@ class Decoder(nnx.Module):
         self.linear = nnx.Linear(config.latent_dim, w[-1], rngs=rngs)
         chans = (w[4], w[3], w[2], w[1], w[0])
         self.deconvs = nnx.List([
-            nnx.ConvTranspose(cin, cout, kernel_size=(3, 3), strides=(2, 2), padding="VALID", rngs=rngs)
+            nnx.ConvTranspose(cin, cout, kernel_size=(3, 3), strides=(2, 2), padding="VALID",
+                              kernel_init=conv_kernel_init, rngs=rngs)
             for cin, cout in zip(chans[:-1], chans[1:])])
-        self.out = nnx.ConvTranspose(w[0], 1, kernel_size=(4, 4), strides=(2, 2), padding="VALID", rngs=rngs)
+        self.out = nnx.ConvTranspose(w[0], 1, kernel_size=(4, 4), strides=(2, 2), padding="VALID",
+                                     kernel_init=conv_kernel_init, rngs=rngs)
 
     def features(self, z: jax.Array) -> list[jax.Array]:
         """Activations after each transposed convolution, the last being the logits [B, 64, 64, 1]."""

@@ -8,7 +8,7 @@ from flax import nnx
 
 from granjax.latent import (CPU_CONFIG, THESIS_CONFIG, VAE, VAEConfig, decode, encode, kl_divergence,
                             loss_terms, reconstruction_nll, reparameterize)
-from granjax.latent.vae import abstract_vae, count_params, layer_shapes
+from granjax.latent.vae import abstract_vae, conv_kernel_init, count_params, layer_shapes
 
 
 def test_layer_shapes_match_tables_5_2_and_5_3():
@@ -41,6 +41,24 @@ def test_cpu_sized_model_has_the_same_layout_with_smaller_widths():
     # 13k weights are 4 % of 1/64 of the thesis model's 19.6 M), so within a factor 1.1 of 1/64
     ratio = count_params(model) / count_params(full)
     assert 1 / 64 <= ratio <= 1.1 / 64
+
+
+def test_conv_kernels_are_flax_default_lecun_normal_draws():
+    # conv_kernel_init draws the [4, 4, in, out] kernel as a [16·in, out] matrix (a fast
+    # compile): the same values as Flax's default initializer over the 4-D shape, bit for bit
+    # (same fan-in, same row-major random bits), and the statistics of LeCun normal.
+    key = jax.random.key(11)
+    for shape in ((4, 4, 1, 8), (3, 3, 8, 4)):
+        ref = nnx.initializers.lecun_normal()(key, shape, jnp.float32)
+        ours = conv_kernel_init(key, shape, jnp.float32)
+        assert ours.shape == shape and ours.dtype == jnp.float32
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))
+    big = np.asarray(conv_kernel_init(key, (4, 4, 64, 64)))  # 65,536 draws, fan-in 1,024
+    # variance 1 / fan-in: the sample variance of 65,536 draws has a relative standard error
+    # of √(2/n) ≈ 0.6 % (less for the truncated normal), so 3 % is 5 standard errors
+    assert abs(big.var() * 1024 - 1.0) < 0.03
+    # truncated at 2 standard deviations of the untruncated normal (std 1/√fan-in / 0.8796)
+    assert np.abs(big).max() <= 2 / 0.87962566103423978 / 32 + 1e-6
 
 
 @pytest.mark.parametrize("bad", [dict(widths=(1, 2, 3)), dict(latent_dim=0), dict(hidden=-1),
