@@ -19,8 +19,10 @@ jax.config.update("jax_enable_x64", True)
 # A compilation cache on disk, shared by the xdist workers: a program that the other worker
 # (or this one, before `jax.clear_caches` below) already compiled is loaded instead of
 # compiled again. The key is the program, its compile options and the JAX version, so
-# results do not depend on the cache. Programs that compile in under a second are left
-# out (the disk round trip is not worth it). A maximum size makes JAX take a file lock
+# results do not depend on the cache. Programs that compile in under 0.1 s are left out
+# (the disk round trip is not worth it); most of the suite's programs are small ones that
+# take 0.1–0.7 s each on a 2-core CPU, and with 0.1 instead of 1 s the suite ran in 789
+# instead of 885 s (session 19, same code, one run each, cold cache, 1,134 entries, 48 MB). A maximum size makes JAX take a file lock
 # (the `filelock` package) around every read and write, so a worker never reads an entry
 # the other is still writing. GRANJAX_TEST_JAX_CACHE="" switches it off; another path moves
 # it. (Session 10's cache segfaulted in a write: that was before the memory-map bound
@@ -30,7 +32,7 @@ _CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
                                      ".pytest_cache", "jax"))
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; enables the lock
 
 

@@ -105,7 +105,10 @@ def test_energy_drift_scales_as_dt_squared():
     # No damping, no friction, C¹ level-set interpolation (the bilinear ∇Φ jumps across
     # cells, which costs O(dt) per crossing): velocity Verlet's energy error is bounded
     # and O(dt²). Four disks bouncing in a box with gravity for the same simulated time.
-    dts = np.array([4e-7, 2e-7, 1e-7])
+    # dt ≤ 8e-7 s is far below the critical estimate (3.6e-4 s, `critical_dt`) and already
+    # in the asymptotic range: errors 6.0e-7, 1.5e-7, 4.0e-8 (slope 1.96; with 4e-7, 2e-7,
+    # 1e-7 the slope is 1.94 for twice the steps)
+    dts = np.array([8e-7, 4e-7, 2e-7])
     n = (1.5e-3 / dts).astype(int)
     errs = np.array([_box_energy(dt, int(k)) for dt, k in zip(dts, n)])
     slope = np.polyfit(np.log(dts), np.log(errs), 1)[0]
