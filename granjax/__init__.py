@@ -6,10 +6,12 @@ Level-set DEM in 2D and 3D (`granjax.dem`), grain geometry and morphology
 side effect: before JAX has started a backend it adds
 ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS``, which cuts the CPU compile time
 of granjax's programs to ~0.7× (`granjax._xla`; ``GRANJAX_XLA_CPU_DEFAULTS=0`` turns it
-off; `XLA_CPU_DEFAULTS` says what was done).
+off; `XLA_CPU_DEFAULTS` says what was done). `enable_compile_cache` keeps compiled programs on
+disk for later processes (``granjax run`` turns it on; `granjax._cache`).
 """
 
 from granjax import _xla
+from granjax._cache import enable_compile_cache
 
 __version__ = "0.1.0"
 

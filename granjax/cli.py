@@ -8,6 +8,10 @@ one in the checkout granjax was installed from (editable install).
 Exit codes: 0 complete, 1 the job failed, 2 bad config or arguments,
 130 interrupted (Ctrl-C / SIGTERM; the record says ``interrupted`` and the last
 checkpoint stays for ``granjax run --resume RUN_DIR``).
+
+``granjax run`` keeps compiled programs in a cache folder on disk and loads them in later
+runs (``~/.cache/granjax/jax``; ``GRANJAX_COMPILE_CACHE=0`` turns it off, another value
+moves it: `granjax._cache`). The run record's ``device.compile_cache`` names the folder.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from granjax._cache import enable_compile_cache
 from granjax.io.config import ConfigError, describe, dump_config
 
 __all__ = ["main"]
@@ -54,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.resume and args.config:
             raise ConfigError("give either CONFIG or --resume RUN_DIR, not both")
+        # compiled programs kept on disk for the next run (granjax._cache; before any compile)
+        try:
+            enable_compile_cache()
+        except ValueError as err:  # a malformed GRANJAX_COMPILE_CACHE_MIN_S
+            raise ConfigError(str(err)) from None
         run = jobs.run_config(args.config, out=args.out, overrides=args.overrides, name=args.name,
                               resume=args.resume, progress=not args.quiet,
                               argv=["granjax", *(sys.argv[1:] if argv is None else argv)])

@@ -30,6 +30,9 @@ jax.config.update("jax_enable_x64", True)
 _CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
                         os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                      ".pytest_cache", "jax"))
+# `granjax run` in a child process (tests of the command line, notebooks) uses the same
+# folder, or none: never the user's own ~/.cache/granjax (granjax._cache)
+os.environ["GRANJAX_COMPILE_CACHE"] = _CACHE or "0"
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)

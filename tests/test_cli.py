@@ -105,6 +105,65 @@ def test_run_without_arguments_uses_quickstart_env(tmp_path, monkeypatch, capsys
     assert run.record["wall_s"] > 0 and "job_s" in run.record["timings"]
 
 
+
+def _cache_entries(folder):
+    return sorted(f.name for f in folder.iterdir() if f.is_file() and not f.name.endswith(".lock"))
+
+
+def test_compile_cache_is_filled_by_one_run_and_used_by_the_next(tmp_path):
+    """`granjax run` keeps its compiled programs on disk (granjax._cache): a second process
+    running the same config compiles nothing (JAX logs a cache hit for every program and
+    no miss; the folder's entries are unchanged) and writes the same results."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(TINY)
+    cache = tmp_path / "cc"
+    env = {**os.environ, "GRANJAX_COMPILE_CACHE": str(cache), "GRANJAX_COMPILE_CACHE_MIN_S": "0",
+           "JAX_LOG_COMPILES": "1", "JAX_EXPLAIN_CACHE_MISSES": "1"}  # JAX logs hits, misses
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    entries, results, hits, misses = [], [], [], []
+    for name in ("first", "second"):
+        proc = subprocess.run([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out",
+                               str(tmp_path / "runs"), "--name", name, "--quiet"], env=env,
+                              check=True, capture_output=True, text=True)
+        hits.append(proc.stderr.count("Persistent compilation cache hit"))
+        misses.append(proc.stderr.count("PERSISTENT COMPILATION CACHE MISS"))
+        entries.append(_cache_entries(cache))
+        run = load_run(tmp_path / "runs" / name)
+        assert run.record["device"]["compile_cache"] == str(cache)
+        results.append(run.results["shapes"])
+    assert misses[0] > 0 and hits[0] == 0  # a fresh folder: every program compiled and stored
+    assert hits[1] == misses[0] and misses[1] == 0  # every one loaded, none compiled
+    assert len(entries[0]) > 0 and entries[1] == entries[0]
+    assert results[1] == results[0]
+    off = subprocess.run([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out",
+                          str(tmp_path / "runs"), "--name", "off", "--quiet"], check=True,
+                         env={**env, "GRANJAX_COMPILE_CACHE": "0"}, capture_output=True)
+    assert off.returncode == 0
+    assert load_run(tmp_path / "runs" / "off").record["device"]["compile_cache"] is None
+
+
+def test_compile_cache_settings(tmp_path, monkeypatch, capsys):
+    from granjax import _cache
+
+    monkeypatch.delenv(_cache.ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _cache.default_path() == str(tmp_path / "xdg" / "granjax" / "jax")
+    for off in ("0", "off", "", " False "):
+        monkeypatch.setenv(_cache.ENV, off)
+        assert _cache.default_path() is None
+    monkeypatch.setenv(_cache.ENV, "~/somewhere")
+    assert _cache.default_path() == os.path.join(os.path.expanduser("~"), "somewhere")
+    # a folder configured before (here: the test session's) is kept as it is
+    import jax
+    assert _cache.enable_compile_cache(tmp_path / "other") == jax.config.jax_compilation_cache_dir
+    # a malformed threshold is a config error naming the variable (exit 2, nothing run)
+    monkeypatch.setenv(_cache.MIN_ENV, "soon")
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(TINY)
+    assert main(["run", str(cfg), "--out", str(tmp_path / "runs"), "--quiet"]) == 2
+    assert "GRANJAX_COMPILE_CACHE_MIN_S" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
 def test_run_without_arguments_finds_configs_under_cwd(tmp_path, monkeypatch):
     monkeypatch.delenv(QUICKSTART_ENV, raising=False)
     (tmp_path / "configs").mkdir()

@@ -140,7 +140,8 @@ def device_info() -> dict[str, Any]:
         devs = jax.devices()
         info.update(backend=jax.default_backend(), devices=[str(d) for d in devs],
                     device_kind=devs[0].device_kind if devs else None,
-                    x64=bool(jax.config.jax_enable_x64))
+                    x64=bool(jax.config.jax_enable_x64),
+                    compile_cache=jax.config.jax_compilation_cache_dir or None)
     except Exception as err:  # a broken accelerator setup must not stop the record being written
         info["backend_error"] = repr(err)
     return info
