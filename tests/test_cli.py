@@ -105,7 +105,6 @@ def test_run_without_arguments_uses_quickstart_env(tmp_path, monkeypatch, capsys
     assert run.record["wall_s"] > 0 and "job_s" in run.record["timings"]
 
 
-
 def _cache_entries(folder):
     return sorted(f.name for f in folder.iterdir() if f.is_file() and not f.name.endswith(".lock"))
 
@@ -135,10 +134,9 @@ def test_compile_cache_is_filled_by_one_run_and_used_by_the_next(tmp_path):
     assert hits[1] == misses[0] and misses[1] == 0  # every one loaded, none compiled
     assert len(entries[0]) > 0 and entries[1] == entries[0]
     assert results[1] == results[0]
-    off = subprocess.run([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out",
-                          str(tmp_path / "runs"), "--name", "off", "--quiet"], check=True,
-                         env={**env, "GRANJAX_COMPILE_CACHE": "0"}, capture_output=True)
-    assert off.returncode == 0
+    subprocess.run([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out",
+                    str(tmp_path / "runs"), "--name", "off", "--quiet"], check=True,
+                   env={**env, "GRANJAX_COMPILE_CACHE": "0"}, capture_output=True)
     assert load_run(tmp_path / "runs" / "off").record["device"]["compile_cache"] is None
 
 
@@ -163,6 +161,7 @@ def test_compile_cache_settings(tmp_path, monkeypatch, capsys):
     assert main(["run", str(cfg), "--out", str(tmp_path / "runs"), "--quiet"]) == 2
     assert "GRANJAX_COMPILE_CACHE_MIN_S" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
 
 def test_run_without_arguments_finds_configs_under_cwd(tmp_path, monkeypatch):
     monkeypatch.delenv(QUICKSTART_ENV, raising=False)
