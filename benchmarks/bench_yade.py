@@ -9,6 +9,8 @@ models: ``point`` (deepest node, linear spring k_n = KN, the YADE-like law, but 
 checks nodes of both grains) and ``node`` (traction × node area, k_n mapped so that one
 node carries KN; `yade_scenario.node_law_kn`). They are different models from YADE's
 master–slave contact (peer README §7), so φ and Z are compared within seed scatter only.
+``--settle-law master_slave`` runs granjax with YADE's own one-sided rule (the lower id's
+nodes in the other's level set, its own normal: `granjax.dem.laws`), like for like.
 
 What is printed, per case: time per step (wall; granjax's dense cases: the median of
 ``--repeat`` runs of the same steps from the same state, 3 by default), CPU time per step (all threads), steps/s,
@@ -414,7 +416,8 @@ def main() -> None:
     ap.add_argument("--settle-n", type=int, default=100)
     ap.add_argument("--settle-seeds", type=int, nargs="+", default=[1],
                     help="lattice seeds (settle_box.py SEED) of the settling runs, same in both codes")
-    ap.add_argument("--settle-law", default="point")
+    ap.add_argument("--settle-law", default="point", choices=("point", "master_slave", "node"),
+                    help="granjax's contact law in the settling runs")
     ap.add_argument("--settle-dtype", default="float32")
     ap.add_argument("--settle-max-wall", type=float, default=240.0,
                     help="wall-clock cap of each settling run, s (YADE: MAX_WALL)")

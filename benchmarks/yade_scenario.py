@@ -227,7 +227,8 @@ def node_law_kn(sc: Scenario, kn_point: float | None = None) -> float:
 
 
 def params(sc: Scenario, law: str = "point", *, dt: float | None = None):
-    """`granjax.dem.Params` of the scenario for ``law`` ("point": k_n = KN N/m; "node": mapped).
+    """`granjax.dem.Params` of the scenario for ``law`` ("point", "master_slave": k_n = KN N/m;
+    "node": mapped).
 
     No contact viscosity (e_n = e_t = 1), Cundall local damping DAMP, friction MU on grains
     and walls, k_s/k_n = KS/KN, gravity −G along z (peer README §3.6–§3.10).
@@ -237,12 +238,12 @@ def params(sc: Scenario, law: str = "point", *, dt: float | None = None):
     p = sc.params
     kn = float(p.get("KN", KN))
     ks = float(p.get("KS", KS_OVER_KN * kn))
-    if law == "point":
+    if law in ("point", "master_slave"):
         k_n = kn
     elif law == "node":
         k_n = node_law_kn(sc)
     else:
-        raise ValueError(f"law must be 'point' or 'node', got {law!r}")
+        raise ValueError(f"law must be 'point', 'master_slave' or 'node', got {law!r}")
     return make_params(3, dt=float(p.get("DT", DT)) if dt is None else dt, k_n=k_n,
                        k_s=k_n * ks / kn, mu=float(p.get("MU", MU)), e_n=1.0, e_t=1.0,
                        local_damping=float(p.get("DAMP", DAMP)),

@@ -1532,7 +1532,10 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         dmax = jax.ops.segment_max(pen, slot, num_segments=2 * p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0).reshape(p, 2)
         delta = dmax.mean(1)
-    else:  # point law: the single deepest node of both directions, bare spring k_n δ
+    else:  # point laws: the single deepest node, bare spring k_n δ
+        one_sided = params.law == "master_slave"
+        if one_sided:  # only i's nodes in Φ_j (pairs are i < j; direction 0: query i)
+            pen = jnp.where(direction == 0, pen, 0.0)
         dmax = jax.ops.segment_max(pen, pair, num_segments=p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0)
         is_max = good & (pen > 0) & (pen >= dmax[pair])
@@ -1541,15 +1544,34 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
                                     indices_are_sorted=True)
         has = first < cap
         fc = jnp.minimum(first, cap - 1)
-        nn = jnp.stack(to_world([c[fc] for c in g_c], fc), -1)
+        delta = jnp.where(has, dmax, 0.0)
+        if one_sided:
+            # YADE's normal: the slave i's own outward ∇Φ_i at its deepest node p, to world,
+            # pointing from i to j; the force on i is −k_n δ n̂ at C = x_node − δ/2 n̂
+            tq = pts["tq"]
+            p_fc = (templates.nodes[0][node[fc]] if tq is None
+                    else templates.nodes[tq[fc], node[fc]])
+            if params.smooth:
+                gq = jax.vmap(lambda t, yy: phi_value_and_grad(templates, t, yy, True)[1])(
+                    jnp.zeros_like(fc) if tq is None else tq[fc], p_fc)
+            else:
+                gq = jnp.stack(phi_lookup_linear(templates, None if tq is None else tq[fc],
+                                                 p_fc, columns=True)[1], -1)
+            nn = _rotate(frames[query[fc]], gq)
+        else:
+            nn = jnp.stack(to_world([c[fc] for c in g_c], fc), -1)
         nlen = laws.safe_sqrt(jnp.sum(nn * nn, -1, keepdims=True))
         nhat = nn / jnp.where(nlen > 0, nlen, 1.0)
-        delta = jnp.where(has, dmax, 0.0)
-        sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]
-        f_i = (sign * params.k_n * delta[:, None]) * nhat
-        f_el = jnp.where(has[:, None], f_i, 0.0)
-        point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
-                          + 0.5 * delta[:, None] * nhat, 0.0)
+        if one_sided:
+            f_el = jnp.where(has[:, None], -params.k_n * delta[:, None] * nhat, 0.0)
+            point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
+                              - 0.5 * delta[:, None] * nhat, 0.0)
+        else:
+            sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]
+            f_i = (sign * params.k_n * delta[:, None]) * nhat
+            f_el = jnp.where(has[:, None], f_i, 0.0)
+            point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
+                              + 0.5 * delta[:, None] * nhat, 0.0)
         ti = cross(point - xi, f_el)
         tj = cross(point - xj, -f_el)
         k_eff = jnp.where(has, params.k_n, 0.0)

@@ -16,6 +16,17 @@ traction over the wetted arc / cap):
 
 ``law="point"``: the single deepest node carries a bare linear spring
 F = k_n δ (k_n in N/m): the Kawamoto / YADE model, contact duration π√(m/k).
+Both directions are searched (i's nodes in Φ_j and j's in Φ_i), and the force is
+along the host's ∇Φ at that node.
+
+``law="master_slave"``: the same spring, with YADE 2023.02a's one-sided rule
+(`Ig2_LevelSet_LevelSet_ScGeom` for grains of equal volume, peer README §3.8):
+only the lower-index grain i's nodes are tested against Φ_j, and the force
+−k_n δ n̂ on i is along i's own outward normal n̂ = R_i ∇̂Φ_i(p) at its deepest
+node p, acting at C = x_p − (δ/2) n̂. It exists to compare with YADE like for
+like: an overlap that only j's nodes see (j's surface between i's nodes) gives
+no force, so packings interpenetrate more than with ``"point"``. Walls use the
+deepest node either way.
 
 Damping from the coefficient of restitution
 -------------------------------------------

@@ -20,7 +20,7 @@ from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.integrate import world_angular_velocity
 
-LAWS = ("node", "point")
+LAWS = ("node", "point", "master_slave")
 
 
 @struct.dataclass
@@ -86,7 +86,9 @@ class Params:
     walls: walls_mod.Walls
     """analytic walls (W may be 0)."""
     law: str = struct.field(pytree_node=False, default="node")
-    """"node" (traction × node weight, both directions averaged) or "point" (deepest node spring)."""
+    """"node" (traction × node weight, both directions averaged), "point" (deepest node of
+    both directions, bare spring) or "master_slave" (YADE 2023's rule: the deepest of the
+    lower-index grain's nodes in the other's level set, along its own normal)."""
     hertz_exponent: float = struct.field(pytree_node=False, default=1.0)
     """α in the traction k_n pen^α (1: linear)."""
     smooth: bool = struct.field(pytree_node=False, default=False)

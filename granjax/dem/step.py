@@ -298,7 +298,7 @@ def critical_dt(templates, params: Params, *, contact_fraction: float = 0.1) -> 
     inertia = float(np.min(np.asarray(templates.inertia)))
     r = float(np.max(np.asarray(templates.radius)))
     kn = float(params.k_n)
-    if params.law == "point":
+    if params.law in ("point", "master_slave"):
         k = kn
     else:
         wsum = float(np.max(np.asarray(templates.node_weight).sum(1)))

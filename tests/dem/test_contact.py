@@ -1,6 +1,8 @@
 """Static contact geometry: node-law convergence, level-set overlap of true disks/spheres,
 action–reaction, history carry-over."""
 
+import functools
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -249,3 +251,103 @@ def test_node_law_pair_sums_equal_a_per_node_reference(dim, monkeypatch):
                                    atol=1e-12 * scale_t)
         np.testing.assert_allclose(np.asarray(g.point)[k], csum / wsum, rtol=0, atol=1e-12 * R)
     assert np.abs(tau_i).max() > 1e-3 * scale_t  # a non-round pair: the torques are not ~0
+
+
+def _trilinear_and_grad(tmpl, y):
+    """Numpy reference: the (bi/tri)linear interpolant of template 0's Φ and its gradient at
+    body-frame points y [M, d] inside the grid (YADE's lookup, peer README §3.1)."""
+    phi = np.asarray(tmpl.phi[0])
+    org, h = np.asarray(tmpl.origin[0]), float(tmpl.spacing[0])
+    d = y.shape[1]
+    g = (y - org) / h
+    i0 = np.clip(np.floor(g).astype(int), 0, np.array(phi.shape) - 2)
+    t = g - i0
+    val, grad = np.zeros(len(y)), np.zeros_like(y)
+    for off in np.ndindex(*(2,) * d):
+        w = [t[:, k] if o else 1 - t[:, k] for k, o in enumerate(off)]
+        c = phi[tuple(i0[:, k] + o for k, o in enumerate(off))]
+        val += functools.reduce(np.multiply, w) * c
+        for k in range(d):
+            dw = [(1.0 if off[k] else -1.0) / h if m == k else w[m] for m in range(d)]
+            grad[:, k] += functools.reduce(np.multiply, dw) * c
+    return val, grad
+
+
+def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(rng):
+    # law="master_slave" is YADE 2023's Ig2_LevelSet_LevelSet_ScGeom for equal grains: the
+    # lower index i's nodes in Φ_j only; the deepest carries −k δ n̂ on i, n̂ = R_i ∇̂Φ_i at
+    # that node, at C = x_node − δ/2 n̂. Reference: the rule re-implemented here with numpy
+    # (trilinear Φ and its gradient, quaternion rotations) on overlapping ellipsoids in
+    # random orientations; the same float64 arithmetic in another order, so 1e-9 relative.
+    tmpl = ellipsoid(1.5 * R, R, 0.7 * R, n_nodes=400)
+    x = np.array([[0, 0, 0], [1.9 * R, 0.2 * R, 0.1 * R], [0.2 * R, 1.8 * R, -0.2 * R],
+                  [1.7 * R, 1.9 * R, 0.3 * R]])
+    q = rng.normal(size=(4, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    k = 1e5
+    p = dem.make_params(3, dt=1e-7, k_n=k, mu=0.0, e_n=1.0, gravity=np.zeros(3),
+                        law="master_slave")
+    cf, _ = _evaluate(dem.init_state(x, tmpl, orientation=q), tmpl, p)
+
+    def rot(qq):
+        w, a, b, c = qq
+        return np.array([[1 - 2 * (b * b + c * c), 2 * (a * b - w * c), 2 * (a * c + w * b)],
+                         [2 * (a * b + w * c), 1 - 2 * (a * a + c * c), 2 * (b * c - w * a)],
+                         [2 * (a * c - w * b), 2 * (b * c + w * a), 1 - 2 * (a * a + b * b)]])
+
+    nodes = np.asarray(tmpl.nodes[0])
+    pairs = np.asarray(cf.pairs)
+    seen = 0
+    for row, (i, j) in enumerate(pairs):
+        if i >= len(x):
+            continue
+        ri, rj = rot(q[i]), rot(q[j])
+        xw = x[i] + nodes @ ri.T
+        val, _ = _trilinear_and_grad(tmpl, (xw - x[j]) @ rj)
+        kmin = int(np.argmin(val))
+        if val[kmin] >= 0:  # no node of i inside j: no force, whatever j's nodes do
+            assert np.all(np.asarray(cf.force[row]) == 0), (i, j)
+            continue
+        seen += 1
+        delta = -val[kmin]
+        _, gi = _trilinear_and_grad(tmpl, nodes[kmin:kmin + 1])
+        n = ri @ gi[0]
+        n /= np.linalg.norm(n)
+        np.testing.assert_allclose(float(cf.overlap[row]), delta, rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(cf.force[row]), -k * delta * n, rtol=1e-9,
+                                   atol=1e-12 * k * delta)
+        np.testing.assert_allclose(np.asarray(cf.point[row]), xw[kmin] - 0.5 * delta * n,
+                                   rtol=0, atol=1e-12 * R)
+    assert seen >= 2, f"the arrangement should give at least two master–slave contacts, got {seen}"
+
+
+def test_master_slave_law_misses_an_overlap_only_the_higher_index_grain_sees():
+    # Two disks with six nodes each: B's node pokes 0.05 R into A's face midway between two
+    # of A's nodes, which stay 0.19 R outside B. The point law (both directions) finds the
+    # overlap; the master–slave rule tests only the lower index's nodes, so it sees it only
+    # when B has the lower index — YADE's hidden overlaps. Overlap to the bilinear error
+    # h²/(2R) of the exact SDF at h = R/40 (3e-4 R), as in the test above.
+    tmpl = disk(R, n_nodes=6, spacing=R / 40)
+    a0 = float(np.arctan2(*np.asarray(tmpl.nodes[0, 0])[::-1]))  # node 0's polar angle
+    ori_a = np.pi / 6 - a0   # A: nodes at ±30° about +x (a face towards B)
+    ori_b = np.pi - a0       # B: node 0 at −x (a vertex towards A)
+    delta = 0.05 * R
+    xa, xb = [0.0, 0.0], [2 * R - delta, 0.0]
+    tol = (R / 40) ** 2 / (2 * R) + 1e-12
+    for law in ("point", "master_slave"):
+        p = dem.make_params(2, dt=1e-7, k_n=1e5, gravity=[0, 0], law=law)
+        for order in ((0, 1), (1, 0)):  # A is grain 0, then grain 1
+            xs = np.array([[xa, xb][o] for o in order])
+            ori = np.array([[ori_a, ori_b][o] for o in order])
+            cf, _ = _evaluate(dem.init_state(xs, tmpl, orientation=ori), tmpl, p)
+            sees = law == "point" or order == (1, 0)
+            ov = float(cf.overlap[0])
+            if sees:
+                assert abs(ov - delta) < tol, (law, order, ov)
+                f_a = np.asarray(cf.force[0]) * (1 if order == (0, 1) else -1)
+                # pushes A away (−x); the normal is the gradient of the bilinear interpolant,
+                # whose direction is off the radial one by O(h/R) = 2.5 % at most
+                assert f_a[0] < 0 and abs(f_a[1]) < 0.025 * abs(f_a[0])
+                np.testing.assert_allclose(np.linalg.norm(f_a), 1e5 * ov, rtol=1e-12)
+            else:
+                assert ov == 0.0 and np.all(np.asarray(cf.force[0]) == 0.0), (law, order, ov)
