@@ -26,7 +26,8 @@ only the lower-index grain i's nodes are tested against Φ_j, and the force
 node p, acting at C = x_p − (δ/2) n̂. It exists to compare with YADE like for
 like: an overlap that only j's nodes see (j's surface between i's nodes) gives
 no force, so packings interpenetrate more than with ``"point"``. Walls use the
-deepest node either way.
+deepest node either way. (YADE takes the smaller-volume grain as the slave; granjax
+always takes the lower index, which is the same rule for grains of one volume.)
 
 Damping from the coefficient of restitution
 -------------------------------------------

@@ -321,12 +321,14 @@ def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(rng):
     assert seen >= 2, f"the arrangement should give at least two master–slave contacts, got {seen}"
 
 
-def test_master_slave_law_misses_an_overlap_only_the_higher_index_grain_sees():
+@pytest.mark.parametrize("smooth", [False, True])
+def test_master_slave_law_misses_an_overlap_only_the_higher_index_grain_sees(smooth):
     # Two disks with six nodes each: B's node pokes 0.05 R into A's face midway between two
     # of A's nodes, which stay 0.19 R outside B. The point law (both directions) finds the
     # overlap; the master–slave rule tests only the lower index's nodes, so it sees it only
     # when B has the lower index — YADE's hidden overlaps. Overlap to the bilinear error
-    # h²/(2R) of the exact SDF at h = R/40 (3e-4 R), as in the test above.
+    # h²/(2R) of the exact SDF at h = R/40 (3e-4 R), as in the test above; the C¹
+    # interpolant (``smooth``) is at least as close on a smooth SDF.
     tmpl = disk(R, n_nodes=6, spacing=R / 40)
     a0 = float(np.arctan2(*np.asarray(tmpl.nodes[0, 0])[::-1]))  # node 0's polar angle
     ori_a = np.pi / 6 - a0   # A: nodes at ±30° about +x (a face towards B)
@@ -335,7 +337,7 @@ def test_master_slave_law_misses_an_overlap_only_the_higher_index_grain_sees():
     xa, xb = [0.0, 0.0], [2 * R - delta, 0.0]
     tol = (R / 40) ** 2 / (2 * R) + 1e-12
     for law in ("point", "master_slave"):
-        p = dem.make_params(2, dt=1e-7, k_n=1e5, gravity=[0, 0], law=law)
+        p = dem.make_params(2, dt=1e-7, k_n=1e5, gravity=[0, 0], law=law, smooth=smooth)
         for order in ((0, 1), (1, 0)):  # A is grain 0, then grain 1
             xs = np.array([[xa, xb][o] for o in order])
             ori = np.array([[ori_a, ori_b][o] for o in order])
