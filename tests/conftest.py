@@ -24,9 +24,10 @@ jax.config.update("jax_enable_x64", True)
 # take 0.1–0.7 s each on a 2-core CPU, and with 0.1 instead of 1 s the suite ran in 789
 # instead of 885 s (session 19, same code, one run each, cold cache, 1,134 entries, 48 MB).
 # A maximum size makes JAX take a file lock (the `filelock` package) around every read and
-# write, so a worker never reads an entry the other is still writing. GRANJAX_TEST_JAX_CACHE="" switches it off; another path moves
-# it. (Session 10's cache segfaulted in a write: that was before the memory-map bound
-# below, probably the same limit, and without the lock.)
+# write, so a worker never reads an entry the other is still writing.
+# GRANJAX_TEST_JAX_CACHE="" switches it off; another path moves it. (Session 10's cache
+# segfaulted in a write: that was before the memory-map bound below, probably the same
+# limit, and without the lock.)
 _CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
                         os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                      ".pytest_cache", "jax"))

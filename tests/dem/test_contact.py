@@ -1,5 +1,5 @@
 """Static contact geometry: node-law convergence, level-set overlap of true disks/spheres,
-action–reaction, history carry-over."""
+action–reaction, history carry-over, YADE's one-sided (master–slave) point rule."""
 
 import functools
 
