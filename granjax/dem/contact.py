@@ -143,6 +143,10 @@ class NodeList:
     lip: Any = None
     """[] Lipschitz bound of the lookup used by the level-set test (`lookup_lipschitz`);
     None or ≤ 0: no level-set test (every node that passes the cover test is listed)."""
+    one_sided: bool = struct.field(pytree_node=False, default=False)
+    """Static: culled for the one-sided ``law="master_slave"`` (only the slave direction of
+    each pair, `slave_direction`). The narrow phase culls afresh where this differs from
+    its law, so a list built for one rule never serves the other."""
 
 
 @struct.dataclass
@@ -614,10 +618,11 @@ class BroadPhase:
         self.origin = None
         self._periodic_set = False
         self._prune = jax.jit(_prune_pairs, static_argnames=("capacity", "period"))
-        self._count_nodes = jax.jit(count_culled, static_argnames=("smooth_margin", "period"))
+        self._count_nodes = jax.jit(count_culled, static_argnames=("smooth_margin", "period",
+                                                                   "one_sided"))
         self._count_walls = jax.jit(count_wall_candidates)
         self._node_list = jax.jit(fresh_node_list, static_argnames=(
-            "block_capacity", "cover_capacity", "node_capacity"))
+            "block_capacity", "cover_capacity", "node_capacity", "one_sided"))
         self._wall_list = jax.jit(fresh_wall_list, static_argnames=("capacity", "node_capacity"))
 
     def _set_period(self, params, dim: int):
@@ -796,7 +801,7 @@ class BroadPhase:
             if cap < 0.5 * dense:  # a gas now: room for the packing it may become
                 cap = dense
             # the floors of the automatic node-level buffers for that packing (a gas only)
-            self._gas = self._gas_sizes(state, dense)
+            self._gas = self._gas_sizes(state, dense, params.law == "master_slave")
             self.capacity = cap
         gas = {}
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
@@ -819,6 +824,7 @@ class BroadPhase:
             ft = jnp.zeros((cap, d), state.x.dtype)
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
+        one_sided = params.law == "master_slave"  # (one direction per pair culled in)
         if params.smooth:  # the level-set test bounds the linear lookup only
             lip = 0.0
         else:
@@ -828,14 +834,16 @@ class BroadPhase:
             lip = self._lip[key]
         if self.cover_capacity is None or self.block_capacity is None:
             n_blk, cnt = (int(v) for v in self._count_nodes(
-                state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period))
+                state, pairs, self.templates, smooth_margin=margin + self.node_skin, period=period,
+                one_sided=one_sided))
             if self._gas is not None and n_blk < GAS_BLOCK_FILL * self._gas["blocks"]:
                 gas = self._gas  # a gas at the node level: room for its packing
             else:
                 self._gas = None  # dense enough to size every buffer from what it needs now
             if self.block_capacity is None:
                 self.block_capacity = max(int(math.ceil(1.5 * n_blk)) + 16, 32,
-                                          BLOCKS_PER_PAIR[d] * cap, gas.get("blocks", 0))
+                                          BLOCKS_PER_PAIR[d] * cap // (2 if one_sided else 1),
+                                          gas.get("blocks", 0))
             if self.cover_capacity is None:
                 # nodes per block in reach are a property of the shapes: measured now where
                 # enough blocks are in reach, else learned at the first overflow (`grow`)
@@ -881,7 +889,7 @@ class BroadPhase:
             n_wall_nodes = wall_nodes.count
         shift = None if period is None else pair_shift(state.x, pairs, period)
         kw = dict(block_capacity=int(self.block_capacity),
-                  cover_capacity=int(self.cover_capacity), lip=lip)
+                  cover_capacity=int(self.cover_capacity), lip=lip, one_sided=one_sided)
         deferred = defer_lists and self.node_capacity is not None
         nodes = (_unbuilt(fresh_node_list, state, pairs, self.templates, margin, shift,
                           skin=self.node_skin, node_capacity=int(self.node_capacity), **kw)
@@ -953,18 +961,21 @@ class BroadPhase:
             4.0 / 3.0 * math.pi * (2 * r + self.skin) ** 3
         return int(math.ceil(0.5 * n * DENSE_FILL[d] * ball / v))
 
-    def _gas_sizes(self, state, cap: int) -> dict:
+    def _gas_sizes(self, state, cap: int, one_sided: bool = False) -> dict:
         """Node-level buffer sizes for the packing a run may head for (``GAS_*``; ``cap``: that
         packing's pair slots, `_dense_pairs`): floors of the automatic buffers at the first
-        build."""
+        build. ``one_sided`` (``law="master_slave"``): one pair direction is culled in, so
+        the block, cover and node floors are halved (the ``GAS_*`` were calibrated on both
+        directions of equal grains, which need the same)."""
         d = state.dim
         act = np.asarray(state.active, bool)
         n = max(int(act.sum()), 1)
         per_grain = np.asarray(self.templates.node_mask).sum(-1)[np.asarray(state.template)[act]]
         s = float(np.mean(per_grain)) / GAS_REF_NODES[d] if per_grain.size else 1.0
-        return {"blocks": int(math.ceil(GAS_BLOCKS[d] * math.sqrt(s) * cap)),
-                "cover": int(math.ceil(GAS_COVER[d] * s * cap)),
-                "nodes": int(math.ceil(GAS_NODES[d] * s * math.sqrt(cap * n))),
+        f = 0.5 if one_sided else 1.0
+        return {"blocks": int(math.ceil(f * GAS_BLOCKS[d] * math.sqrt(s) * cap)),
+                "cover": int(math.ceil(f * GAS_COVER[d] * s * cap)),
+                "nodes": int(math.ceil(f * GAS_NODES[d] * s * math.sqrt(cap * n))),
                 "walls": int(math.ceil(GAS_WALLS[d] * s ** 0.75 * n ** ((d - 1) / d))),
                 "wall_nodes_per_triple": GAS_WALL_NODES[d] * s ** 0.25}
 
@@ -1202,9 +1213,22 @@ def _pair_frames(state, pairs, templates, frames, margin, shift=None):
     return q, hgr, th, tq, valid, dvec, reach, cover
 
 
-def _cull_blocks(state, pairs, templates, frames, margin, shift=None):
+def slave_direction(state, pairs, templates):
+    """[P] int32 pair direction of the master–slave rule's slave (YADE 2023.02a's
+    `Ig2_LevelSet_LevelSet_ScGeom`): 0 (i's nodes in Φ_j; pairs are i < j) unless i's
+    template has the larger volume, then 1 (j's nodes in Φ_i): the smaller grain's nodes
+    are tested, the lower index on a tie."""
+    n = state.n_grains
+    vol = jax.lax.stop_gradient(templates.volume)[state.template]
+    i = jnp.minimum(pairs[:, 0], n - 1)
+    j = jnp.minimum(pairs[:, 1], n - 1)
+    return (vol[i] > vol[j]).astype(jnp.int32)
+
+
+def _cull_blocks(state, pairs, templates, frames, margin, shift=None, one_sided: bool = False):
     """Block mask [P, 2, K]: the bounding sphere of a block of the query's nodes reaches the
-    host (its bounding sphere and its cover), and the per-pair data for the node test."""
+    host (its bounding sphere and its cover), and the per-pair data for the node test.
+    ``one_sided``: the slave direction only (`slave_direction`)."""
     q, hgr, th, tq, valid, dvec, reach, cover = _pair_frames(state, pairs, templates, frames,
                                                             margin, shift)
     _, _, centre, rho = _node_blocks(templates)
@@ -1217,6 +1241,10 @@ def _cull_blocks(state, pairs, templates, frames, margin, shift=None):
         d2 = _sq_dist(cen[:, :, :, None, :], cq[:, :, None, :, :])
         mask = mask & jnp.any((d2 < rr * rr) & (rr > 0), -1)
     mask = mask & (r >= 0) & valid[:, None, None]
+    if one_sided:
+        side = jnp.arange(2, dtype=jnp.int32)[None, :] == slave_direction(state, pairs,
+                                                                          templates)[:, None]
+        mask = mask & side[:, :, None]
     return mask, (q, hgr, th, tq, dvec, reach, cover)
 
 
@@ -1231,11 +1259,12 @@ def _node_test(p, nmask, dvec, reach, cover):
     return ok & nmask
 
 
-def count_culled(state, pairs, templates, smooth_margin: float = 0.0, period=None):
+def count_culled(state, pairs, templates, smooth_margin: float = 0.0, period=None,
+                 one_sided: bool = False):
     """(blocks, nodes) that survive the narrow phase's culling (sizes its two buffers)."""
     shift = None if period is None else pair_shift(state.x, pairs, period)
     bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(
-        state, pairs, templates, _frames(state), smooth_margin, shift)
+        state, pairs, templates, _frames(state), smooth_margin, shift, one_sided)
     nb, mb, _, _ = _node_blocks(templates)
     p, _, k = bmask.shape
     b = nb.shape[2]
@@ -1299,13 +1328,15 @@ def _listed_points(state, pairs, templates, frames, slot, node, shift=None):
 
 
 def build_node_list(state, pairs, templates, margin, shift, block_capacity: int,
-                    cover_capacity: int, node_capacity: int, phi_cut=None):
+                    cover_capacity: int, node_capacity: int, phi_cut=None,
+                    one_sided: bool = False):
     """The narrow phase's culling: (slot, node, good, n_blocks, n_cover, count) of the nodes
     that may touch their host within ``margin`` (see `narrow_phase`); ``shift`` [P, d] or
-    None. ``phi_cut``: also drop the nodes whose host Φ (linear lookup) is ≥ phi_cut."""
+    None. ``phi_cut``: also drop the nodes whose host Φ (linear lookup) is ≥ phi_cut.
+    ``one_sided``: only the slave direction of each pair (`slave_direction`)."""
     frames = _frames(state)
     bmask, (q, hgr, th, tq, dvec, reach, cover) = _cull_blocks(state, pairs, templates, frames,
-                                                              margin, shift)
+                                                              margin, shift, one_sided)
     nb, mb, _, _ = _node_blocks(templates)
     p, _, kb = bmask.shape
     bsz = nb.shape[2]
@@ -1360,9 +1391,11 @@ def node_list_stale(state, nodes: NodeList, templates):
 
 
 def fresh_node_list(state, pairs, templates, margin, shift, skin, block_capacity: int,
-                    cover_capacity: int, node_capacity: int, lip=None) -> NodeList:
+                    cover_capacity: int, node_capacity: int, lip=None,
+                    one_sided: bool = False) -> NodeList:
     """A `NodeList` built at ``state`` with culling margin ``margin`` + ``skin`` (and, with
-    a Lipschitz bound ``lip`` > 0, the level-set test Φ < margin + lip·skin)."""
+    a Lipschitz bound ``lip`` > 0, the level-set test Φ < margin + lip·skin); ``one_sided``:
+    the slave direction of each pair only (``law="master_slave"``)."""
     skin = jnp.asarray(skin, state.x.dtype)
     lip = jnp.zeros((), state.x.dtype) if lip is None else jnp.asarray(lip, state.x.dtype)
     # lip ≤ 0: no level-set test (an infinite cut); the comparison keeps the cut finite
@@ -1370,11 +1403,11 @@ def fresh_node_list(state, pairs, templates, margin, shift, skin, block_capacity
     cut = jnp.where(lip > 0, margin + lip * skin, jnp.inf)
     slot, node, good, n_blocks, n_cover, count = build_node_list(
         state, pairs, templates, margin + skin, shift, block_capacity, cover_capacity,
-        node_capacity, phi_cut=cut)
+        node_capacity, phi_cut=cut, one_sided=one_sided)
     return NodeList(slot=slot, node=node, good=good, x_ref=jax.lax.stop_gradient(state.x),
                     q_ref=jax.lax.stop_gradient(state.orientation), active_ref=state.active,
                     valid=jnp.ones((), bool), count=count, n_blocks=n_blocks, skin=skin,
-                    n_cover=n_cover, lip=lip)
+                    n_cover=n_cover, lip=lip, one_sided=one_sided)
 
 
 def _evaluate_once(pred, fn, *args):
@@ -1421,17 +1454,20 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     d = state.dim
     cap = contacts.node_capacity
     ccap = contacts.cover_capacity
+    one_sided = params.law == "master_slave"
     nl = contacts.nodes
-    if nl is None or nl.slot.shape[0] != cap:  # no list (or one of another size): cull now
+    if nl is None or nl.slot.shape[0] != cap or nl.one_sided != one_sided:
+        # no list, one of another size or one culled for the other rule: cull now
         skin = 0.0 if nl is None else nl.skin
         lip = (0.0 if params.smooth else 1.0) if nl is None else nl.lip
         nl = fresh_node_list(state, contacts.pairs, templates, margin, pshift, skin,
-                             contacts.block_capacity, ccap, cap, lip)
+                             contacts.block_capacity, ccap, cap, lip, one_sided)
     else:
         nl = jax.lax.cond(
             node_list_stale(state, nl, templates),
             lambda old: fresh_node_list(state, contacts.pairs, templates, margin, pshift,
-                                        old.skin, contacts.block_capacity, ccap, cap, old.lip),
+                                        old.skin, contacts.block_capacity, ccap, cap, old.lip,
+                                        one_sided),
             lambda old: old, nl)
     slot, node, good = nl.slot, nl.node, nl.good
     n_blocks, count = nl.n_blocks, nl.count
@@ -1533,9 +1569,9 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         dmax = jnp.maximum(dmax, 0.0).reshape(p, 2)
         delta = dmax.mean(1)
     else:  # point laws: the single deepest node, bare spring k_n δ
-        one_sided = params.law == "master_slave"
-        if one_sided:  # only i's nodes in Φ_j (pairs are i < j; direction 0: query i)
-            pen = jnp.where(direction == 0, pen, 0.0)
+        if one_sided:  # only the slave's nodes (the list holds no others: kept as a guard)
+            pen = jnp.where(direction == slave_direction(state, contacts.pairs,
+                                                         templates)[pair], pen, 0.0)
         dmax = jax.ops.segment_max(pen, pair, num_segments=p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0)
         is_max = good & (pen > 0) & (pen >= dmax[pair])
@@ -1546,8 +1582,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         fc = jnp.minimum(first, cap - 1)
         delta = jnp.where(has, dmax, 0.0)
         if one_sided:
-            # YADE's normal: the slave i's own outward ∇Φ_i at its deepest node p, to world,
-            # pointing from i to j; the force on i is −k_n δ n̂ at C = x_node − δ/2 n̂
+            # YADE's normal: the slave's own outward ∇Φ at its deepest node p, to world; the
+            # force on the slave is −k_n δ n̂ at C = x_node − δ/2 n̂ (on i: ∓ for slave i / j)
             tq = pts["tq"]
             p_fc = (templates.nodes[0][node[fc]] if tq is None
                     else templates.nodes[tq[fc], node[fc]])
@@ -1562,12 +1598,12 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
             nn = jnp.stack(to_world([c[fc] for c in g_c], fc), -1)
         nlen = laws.safe_sqrt(jnp.sum(nn * nn, -1, keepdims=True))
         nhat = nn / jnp.where(nlen > 0, nlen, 1.0)
+        sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]  # (query i: +1)
         if one_sided:
-            f_el = jnp.where(has[:, None], -params.k_n * delta[:, None] * nhat, 0.0)
+            f_el = jnp.where(has[:, None], -sign * params.k_n * delta[:, None] * nhat, 0.0)
             point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
                               - 0.5 * delta[:, None] * nhat, 0.0)
         else:
-            sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]
             f_i = (sign * params.k_n * delta[:, None]) * nhat
             f_el = jnp.where(has[:, None], f_i, 0.0)
             point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]

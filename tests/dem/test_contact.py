@@ -273,21 +273,29 @@ def _trilinear_and_grad(tmpl, y):
     return val, grad
 
 
-def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(rng):
-    # law="master_slave" is YADE 2023's Ig2_LevelSet_LevelSet_ScGeom for equal grains: the
-    # lower index i's nodes in Φ_j only; the deepest carries −k δ n̂ on i, n̂ = R_i ∇̂Φ_i at
-    # that node, at C = x_node − δ/2 n̂. Reference: the rule re-implemented here with numpy
-    # (trilinear Φ and its gradient, quaternion rotations) on overlapping ellipsoids in
-    # random orientations; the same float64 arithmetic in another order, so 1e-9 relative.
-    tmpl = ellipsoid(1.5 * R, R, 0.7 * R, n_nodes=400)
-    x = np.array([[0, 0, 0], [1.9 * R, 0.2 * R, 0.1 * R], [0.2 * R, 1.8 * R, -0.2 * R],
-                  [1.7 * R, 1.9 * R, 0.3 * R]])
+@pytest.mark.parametrize("sizes", ["equal", "mixed"])
+def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(sizes, rng):
+    # law="master_slave" is YADE 2023's Ig2_LevelSet_LevelSet_ScGeom: the slave S (the
+    # grain of smaller volume, the lower index on a tie) has its nodes tested in Φ of the
+    # other; the deepest carries −k δ n̂ on S, n̂ = R_S ∇̂Φ_S at that node, at
+    # C = x_node − δ/2 n̂. Reference: the rule re-implemented here with numpy (trilinear Φ
+    # and its gradient, quaternion rotations) on overlapping ellipsoids in random
+    # orientations, of one size or two (0.8×: slaves of both indices); the same float64
+    # arithmetic in another order, so 1e-9 relative.
+    parts = [ellipsoid(1.5 * R, R, 0.7 * R, n_nodes=400)]
+    tid = np.zeros(4, int)
+    if sizes == "mixed":
+        parts.append(ellipsoid(1.2 * R, 0.8 * R, 0.56 * R, n_nodes=400))
+        tid = np.array([0, 1, 1, 0])  # pairs (0, 1), (0, 2): slave j; (1, 3), (2, 3): slave i
+    tmpl = stack(parts)
+    x = np.array([[0, 0, 0], [1.7 * R, 0.2 * R, 0.1 * R], [0.2 * R, 1.6 * R, -0.2 * R],
+                  [1.6 * R, 1.7 * R, 0.3 * R]])
     q = rng.normal(size=(4, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     k = 1e5
     p = dem.make_params(3, dt=1e-7, k_n=k, mu=0.0, e_n=1.0, gravity=np.zeros(3),
                         law="master_slave")
-    cf, _ = _evaluate(dem.init_state(x, tmpl, orientation=q), tmpl, p)
+    cf, _ = _evaluate(dem.init_state(x, tmpl, orientation=q, template=tid), tmpl, p)
 
     def rot(qq):
         w, a, b, c = qq
@@ -295,30 +303,67 @@ def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(rng):
                          [2 * (a * b + w * c), 1 - 2 * (a * a + c * c), 2 * (b * c - w * a)],
                          [2 * (a * c - w * b), 2 * (b * c + w * a), 1 - 2 * (a * a + b * b)]])
 
-    nodes = np.asarray(tmpl.nodes[0])
+    vol = [float(t.volume[0]) for t in parts]
     pairs = np.asarray(cf.pairs)
-    seen = 0
+    seen = {0: 0, 1: 0}  # contacts by the slave's side (0: i, 1: j)
     for row, (i, j) in enumerate(pairs):
         if i >= len(x):
             continue
-        ri, rj = rot(q[i]), rot(q[j])
-        xw = x[i] + nodes @ ri.T
-        val, _ = _trilinear_and_grad(tmpl, (xw - x[j]) @ rj)
+        side = int(vol[tid[i]] > vol[tid[j]])
+        s_, h_ = (i, j) if side == 0 else (j, i)
+        nodes = np.asarray(parts[tid[s_]].nodes[0])
+        rs, rh = rot(q[s_]), rot(q[h_])
+        xw = x[s_] + nodes @ rs.T
+        val, _ = _trilinear_and_grad(parts[tid[h_]], (xw - x[h_]) @ rh)
         kmin = int(np.argmin(val))
-        if val[kmin] >= 0:  # no node of i inside j: no force, whatever j's nodes do
+        if val[kmin] >= 0:  # no node of the slave inside the other: no force at all
             assert np.all(np.asarray(cf.force[row]) == 0), (i, j)
             continue
-        seen += 1
+        seen[side] += 1
         delta = -val[kmin]
-        _, gi = _trilinear_and_grad(tmpl, nodes[kmin:kmin + 1])
-        n = ri @ gi[0]
+        _, gs = _trilinear_and_grad(parts[tid[s_]], nodes[kmin:kmin + 1])
+        n = rs @ gs[0]
         n /= np.linalg.norm(n)
+        f_i = -k * delta * n * (1 if side == 0 else -1)  # −k δ n̂ acts on the slave
         np.testing.assert_allclose(float(cf.overlap[row]), delta, rtol=1e-9)
-        np.testing.assert_allclose(np.asarray(cf.force[row]), -k * delta * n, rtol=1e-9,
+        np.testing.assert_allclose(np.asarray(cf.force[row]), f_i, rtol=1e-9,
                                    atol=1e-12 * k * delta)
         np.testing.assert_allclose(np.asarray(cf.point[row]), xw[kmin] - 0.5 * delta * n,
                                    rtol=0, atol=1e-12 * R)
-    assert seen >= 2, f"the arrangement should give at least two master–slave contacts, got {seen}"
+    assert seen[0] >= 2, f"the arrangement should give two contacts with slave i: {seen}"
+    if sizes == "mixed":
+        assert seen[1] >= 1, f"the arrangement should give a contact with slave j: {seen}"
+
+
+@pytest.mark.parametrize("smaller", ["A", "B"])
+def test_master_slave_law_tests_the_smaller_grains_nodes_in_either_order(smaller):
+    # The disks of the test below, one of them 0.9× the other: the smaller grain is the
+    # slave whatever its index. B (a node 0.05 R into A) smaller: the overlap is found in
+    # both orders; A smaller (its nodes ≥ 0.16 R outside B): in neither. Tolerance as below.
+    big, small = disk(R, n_nodes=6, spacing=R / 40), disk(0.9 * R, n_nodes=6, spacing=R / 40)
+    ta, tb = (big, small) if smaller == "B" else (small, big)
+    tmpl = stack([ta, tb])
+    angle = lambda t: float(np.arctan2(*np.asarray(t.nodes[0, 0])[::-1]))
+    ori_a = np.pi / 6 - angle(ta)  # A: nodes at ±30° about +x (a face towards B)
+    ori_b = np.pi - angle(tb)      # B: node 0 at −x (a vertex towards A)
+    delta = 0.05 * R
+    ra, rb = (R, 0.9 * R) if smaller == "B" else (0.9 * R, R)
+    xa, xb = [0.0, 0.0], [ra + rb - delta, 0.0]
+    tol = (R / 40) ** 2 / (2 * 0.9 * R) + 1e-12
+    p = dem.make_params(2, dt=1e-7, k_n=1e5, gravity=[0, 0], law="master_slave")
+    for order in ((0, 1), (1, 0)):  # A is grain 0, then grain 1
+        xs = np.array([[xa, xb][o] for o in order])
+        ori = np.array([[ori_a, ori_b][o] for o in order])
+        st = dem.init_state(xs, tmpl, orientation=ori, template=np.array(order))
+        cf, _ = _evaluate(st, tmpl, p)
+        ov = float(cf.overlap[0])
+        if smaller == "B":
+            assert abs(ov - delta) < tol, (order, ov)
+            f_a = np.asarray(cf.force[0]) * (1 if order == (0, 1) else -1)
+            assert f_a[0] < 0 and abs(f_a[1]) < 0.025 * abs(f_a[0])  # pushes A along −x
+            np.testing.assert_allclose(np.linalg.norm(f_a), 1e5 * ov, rtol=1e-12)
+        else:
+            assert ov == 0.0 and np.all(np.asarray(cf.force[0]) == 0.0), (order, ov)
 
 
 @pytest.mark.parametrize("smooth", [False, True])

@@ -56,7 +56,8 @@ def _templates(kind):
 
 
 @pytest.mark.parametrize("kind,law", [("ellipse", "node"), ("mixed2d", "node"),
-                                      ("ellipsoid", "node"), ("ellipsoid", "point")])
+                                      ("ellipsoid", "node"), ("ellipsoid", "point"),
+                                      ("mixed2d", "master_slave")])
 def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
     tmpl = _templates(kind)
     dim = tmpl.dim
@@ -68,6 +69,7 @@ def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
                         gravity=[0.0] * dim)
     bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     c = bp.build(s, p)
+    assert c.nodes.one_sided == (law == "master_slave")
     culled = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
     full_t = _unculled(tmpl)
     c_full = _full_contacts(c, tmpl)
@@ -81,6 +83,38 @@ def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
         a, b = np.asarray(getattr(culled, f)), np.asarray(getattr(full, f))
         scale = np.abs(b).max()
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * scale, err_msg=f)
+
+
+@pytest.mark.parametrize("kind", ["mixed2d", "ellipsoid"])
+def test_one_sided_list_is_the_slave_half_of_the_two_sided_list(kind, rng):
+    # law="master_slave" culls in only each pair's slave direction (`slave_direction`: the
+    # smaller grain, the lower index on a tie). Its node list must be exactly the entries
+    # of the two-sided list in those directions, in the same order (the compaction keeps
+    # the order of the flags, and the two lists' flags agree on the slave directions).
+    tmpl = _templates(kind)
+    dim = tmpl.dim
+    n = 9 if dim == 2 else 8
+    x, ori = _cluster(dim, n, rng, 2.6 * R)
+    s = dem.init_state(x, tmpl, orientation=ori, template=np.arange(n) % tmpl.n_templates)
+    lists = {}
+    for law in ("point", "master_slave"):
+        p = dem.make_params(dim, dt=1e-7, k_n=1e4, law=law, gravity=[0.0] * dim)
+        c = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(s, p)
+        lists[law] = c
+    two, one = lists["point"], lists["master_slave"]
+    np.testing.assert_array_equal(np.asarray(two.pairs), np.asarray(one.pairs))
+    side = np.asarray(contact.slave_direction(s, two.pairs, tmpl))
+    slot, node = np.asarray(two.nodes.slot), np.asarray(two.nodes.node)
+    keep = np.asarray(two.nodes.good) & (slot % 2 == side[slot // 2])
+    k = int(np.asarray(one.nodes.good).sum())
+    assert k == int(one.nodes.count) and k == int(keep.sum())
+    np.testing.assert_array_equal(np.asarray(one.nodes.slot)[:k], slot[keep])
+    np.testing.assert_array_equal(np.asarray(one.nodes.node)[:k], node[keep])
+    # both sides occur in the two-sided list and the one-sided one drops about half
+    assert 0.25 * two.nodes.count < k < 0.75 * two.nodes.count
+    if kind == "mixed2d":  # the clump is the smaller grain: slaves on both sides
+        assert 0 < side[np.asarray(two.pairs)[:, 0] < n].sum() < (np.asarray(two.pairs)[:, 0]
+                                                                    < n).sum()
 
 
 @pytest.mark.parametrize("kind", ["ellipse", "ellipsoid"])

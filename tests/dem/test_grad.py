@@ -12,16 +12,20 @@ R = 0.01
 N_STEPS = 150
 
 
-@pytest.fixture(scope="module")
-def setup():
+@pytest.fixture(scope="module", params=["node", "master_slave"])
+def setup(request):
     # Two disks in a glancing, frictional, damped collision, smooth interpolation and
     # softplus contact activation (ε = 1e-4 R), float64; they touch (overlap ≈ 0.01 R)
-    # from the start and stay in contact during the run.
+    # from the start and stay in contact during the run. The node law (the default) and
+    # YADE's one-sided point rule (k_n in N/m: 1e9 N/m³ × a node's 1.3e-3 m of boundary
+    # ≈ 1e6 N/m), whose deepest node, normal (∇Φ of the slave at its node) and
+    # force all carry the gradient.
+    law = request.param
     tmpl = disk(R, n_nodes=48, spacing=R / 8)
     s = dem.init_state([[0, 0], [1.95 * R, 0.4 * R]], tmpl, v=[[0.5, 0], [-0.5, 0]],
                        w=[3.0, 0.0])
-    p = dem.make_params(2, dt=1e-6, k_n=1e9, mu=0.3, e_n=0.6, e_t=0.6, gravity=[0, 0],
-                        smooth=True, smooth_eps=1e-4 * R)
+    p = dem.make_params(2, dt=1e-6, k_n=1e9 if law == "node" else 1e6, mu=0.3, e_n=0.6,
+                        e_t=0.6, gravity=[0, 0], smooth=True, smooth_eps=1e-4 * R, law=law)
     bp = dem.BroadPhase(tmpl, skin=R, node_capacity=200, verbose=False)
     c = bp.build(s, p)
 
