@@ -8,6 +8,9 @@ overridden by PYTHONPATH; the tree is put first on sys.path):
     python benchmarks/bench_chunk.py .            # this tree
     python benchmarks/bench_chunk.py /tmp/old     # a `git worktree` of another commit
     SHAPES=sphere LAWS="point node" python benchmarks/bench_chunk.py .
+    NS="100 400" LAWS="point master_slave" python benchmarks/bench_chunk.py .
+
+``NS``: the grain counts whose rest states are loaded (``_R1``; 100 by default).
 """
 import importlib
 import os
@@ -27,8 +30,10 @@ def main():
 
     run_mod = importlib.import_module("granjax.dem.run")
     assert run_mod.__file__.startswith(repo), f"granjax imported from {run_mod.__file__}"
-    for shape in os.environ.get("SHAPES", "sphere ellipsoid").split():
-        sc = ys.load(bench_yade.state_file(shape, 100))
+    cases = [(shape, int(n)) for n in os.environ.get("NS", "100").split()
+             for shape in os.environ.get("SHAPES", "sphere ellipsoid").split()]
+    for shape, n_grains in cases:
+        sc = ys.load(bench_yade.state_file(shape, n_grains))
         tm = ys.template(sc)
         x, q, v, w = ys.exported_state(sc, "rest")
         for law in os.environ.get("LAWS", "point node").split():
@@ -43,8 +48,10 @@ def main():
                 jax.block_until_ready(run_mod._chunk_jit(st, c, tm, pr, 100, carry, n=100))
                 if i:
                     best = min(best, time.perf_counter() - t)
-            print(f"{os.path.basename(repo)} {shape} {law}: {best * 10:.2f} ms/step "
-                  f"(best of 3 × 100 steps)", flush=True)
+            bp = info.broad_phase
+            print(f"{os.path.basename(repo)} {shape} N={n_grains} {law}: {best * 10:.2f} ms/step "
+                  f"(best of 3 × 100 steps; buffers: blocks {bp.block_capacity}, cover "
+                  f"{bp.cover_capacity}, nodes {bp.node_capacity})", flush=True)
 
 
 if __name__ == "__main__":

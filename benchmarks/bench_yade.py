@@ -9,8 +9,9 @@ models: ``point`` (deepest node, linear spring k_n = KN, the YADE-like law, but 
 checks nodes of both grains) and ``node`` (traction × node area, k_n mapped so that one
 node carries KN; `yade_scenario.node_law_kn`). They are different models from YADE's
 master–slave contact (peer README §7), so φ and Z are compared within seed scatter only.
-``--settle-law master_slave`` runs granjax with YADE's own one-sided rule (the lower id's
-nodes in the other's level set, its own normal: `granjax.dem.laws`), like for like.
+``--settle-law master_slave`` runs granjax with YADE's own one-sided rule (the smaller
+grain's nodes, here the lower id's, in the other's level set, its own normal:
+`granjax.dem.laws`), like for like.
 
 What is printed, per case: time per step (wall; granjax's dense cases: the median of
 ``--repeat`` runs of the same steps from the same state, 3 by default), CPU time per step (all threads), steps/s,

@@ -20,14 +20,15 @@ Both directions are searched (i's nodes in Φ_j and j's in Φ_i), and the force 
 along the host's ∇Φ at that node.
 
 ``law="master_slave"``: the same spring, with YADE 2023.02a's one-sided rule
-(`Ig2_LevelSet_LevelSet_ScGeom` for grains of equal volume, peer README §3.8):
-only the lower-index grain i's nodes are tested against Φ_j, and the force
-−k_n δ n̂ on i is along i's own outward normal n̂ = R_i ∇̂Φ_i(p) at its deepest
+(`Ig2_LevelSet_LevelSet_ScGeom`, peer README §3.8): only the slave's nodes are
+tested against the other grain's Φ, the slave being the grain of smaller template
+volume (the lower index on a tie, `contact.slave_direction`); the force −k_n δ n̂
+on the slave is along its own outward normal n̂ = R_S ∇̂Φ_S(p) at its deepest
 node p, acting at C = x_p − (δ/2) n̂. It exists to compare with YADE like for
-like: an overlap that only j's nodes see (j's surface between i's nodes) gives
-no force, so packings interpenetrate more than with ``"point"``. Walls use the
-deepest node either way. (YADE takes the smaller-volume grain as the slave; granjax
-always takes the lower index, which is the same rule for grains of one volume.)
+like: an overlap that only the other grain's nodes see (its surface between the
+slave's nodes) gives no force, so packings interpenetrate more than with
+``"point"``. Only the slave's side is culled in, so the narrow phase looks up
+about half the nodes of ``"point"``. Walls use the deepest node either way.
 
 Damping from the coefficient of restitution
 -------------------------------------------

@@ -88,7 +88,8 @@ class Params:
     law: str = struct.field(pytree_node=False, default="node")
     """"node" (traction × node weight, both directions averaged), "point" (deepest node of
     both directions, bare spring) or "master_slave" (YADE 2023's rule: the deepest of the
-    lower-index grain's nodes in the other's level set, along its own normal)."""
+    smaller grain's nodes (the lower index's on a tie) in the other's level set, along its
+    own normal)."""
     hertz_exponent: float = struct.field(pytree_node=False, default=1.0)
     """α in the traction k_n pen^α (1: linear)."""
     smooth: bool = struct.field(pytree_node=False, default=False)
