@@ -440,10 +440,10 @@ def main() -> None:
     variants = []
     for spec in args.cases:
         parts = spec.split(":")
-        if len(parts) not in (2, 3) or parts[0] not in ("point", "node") or parts[1] not in (
-                "float32", "float64"):
+        if len(parts) not in (2, 3) or parts[0] not in ("point", "master_slave", "node") or \
+                parts[1] not in ("float32", "float64"):
             raise ValueError(f"--cases entry {spec!r}: expected LAW:DTYPE[:N,...] with LAW in "
-                             "(point, node) and DTYPE in (float32, float64)")
+                             "(point, master_slave, node) and DTYPE in (float32, float64)")
         ns = [int(v) for v in parts[2].split(",")] if len(parts) == 3 else list(args.n)
         variants.append((parts[0], parts[1], ns))
     if args.settle_dtype not in ("float32", "float64"):

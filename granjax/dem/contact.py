@@ -1443,7 +1443,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     when the list is stale (`node_list_stale`), and the list used is returned in
     ``nodes``. With ``contacts.nodes`` None the culling runs at every evaluation.
     Listed nodes beyond the contact margin add exact zeros, so the forces do not
-    depend on the list's skin.
+    depend on the list's skin. ``law="master_slave"`` culls in only each pair's slave
+    direction (`slave_direction`); a list culled for the other rule is culled afresh.
     """
     frames = _frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
@@ -1569,9 +1570,7 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         dmax = jnp.maximum(dmax, 0.0).reshape(p, 2)
         delta = dmax.mean(1)
     else:  # point laws: the single deepest node, bare spring k_n δ
-        if one_sided:  # only the slave's nodes (the list holds no others: kept as a guard)
-            pen = jnp.where(direction == slave_direction(state, contacts.pairs,
-                                                         templates)[pair], pen, 0.0)
+        # (master_slave: the list holds the slave's nodes only, `NodeList.one_sided`)
         dmax = jax.ops.segment_max(pen, pair, num_segments=p, indices_are_sorted=True)
         dmax = jnp.maximum(dmax, 0.0)
         is_max = good & (pen > 0) & (pen >= dmax[pair])
