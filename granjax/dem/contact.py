@@ -786,6 +786,7 @@ class BroadPhase:
         on this CPU). Buffers not sized yet are sized from lists built here, as without it.
         """
         n = state.n_grains
+        one_sided = params.law == "master_slave"  # (one direction per pair culled in)
         if self.domain is None and params.walls.n_walls:
             self.domain = wall_domain(params.walls)
         self._set_period(params, state.dim)
@@ -801,7 +802,7 @@ class BroadPhase:
             if cap < 0.5 * dense:  # a gas now: room for the packing it may become
                 cap = dense
             # the floors of the automatic node-level buffers for that packing (a gas only)
-            self._gas = self._gas_sizes(state, dense, params.law == "master_slave")
+            self._gas = self._gas_sizes(state, dense, one_sided)
             self.capacity = cap
         gas = {}
         pairs, needed = self._prune(state.x, state.active, radius, cand, self.skin, capacity=cap,
@@ -824,7 +825,6 @@ class BroadPhase:
             ft = jnp.zeros((cap, d), state.x.dtype)
             wall_ft = jnp.zeros((n, w, d), state.x.dtype)
         margin = SOFT_MARGIN * params.smooth_eps
-        one_sided = params.law == "master_slave"  # (one direction per pair culled in)
         if params.smooth:  # the level-set test bounds the linear lookup only
             lip = 0.0
         else:
@@ -1598,15 +1598,12 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
         nlen = laws.safe_sqrt(jnp.sum(nn * nn, -1, keepdims=True))
         nhat = nn / jnp.where(nlen > 0, nlen, 1.0)
         sign = jnp.where(direction[fc] == 0, 1.0, -1.0)[:, None]  # (query i: +1)
+        # the host's normal points into the query grain, the slave's own normal out of it
         if one_sided:
-            f_el = jnp.where(has[:, None], -sign * params.k_n * delta[:, None] * nhat, 0.0)
-            point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
-                              - 0.5 * delta[:, None] * nhat, 0.0)
-        else:
-            f_i = (sign * params.k_n * delta[:, None]) * nhat
-            f_el = jnp.where(has[:, None], f_i, 0.0)
-            point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
-                              + 0.5 * delta[:, None] * nhat, 0.0)
+            sign = -sign
+        f_el = jnp.where(has[:, None], sign * params.k_n * delta[:, None] * nhat, 0.0)
+        point = jnp.where(has[:, None], query_centre(fc) + r_s[fc]
+                          + (-0.5 if one_sided else 0.5) * delta[:, None] * nhat, 0.0)
         ti = cross(point - xi, f_el)
         tj = cross(point - xj, -f_el)
         k_eff = jnp.where(has, params.k_n, 0.0)

@@ -339,7 +339,8 @@ def test_master_slave_law_matches_a_numpy_reference_of_yades_rule(sizes, rng):
 def test_master_slave_law_tests_the_smaller_grains_nodes_in_either_order(smaller):
     # The disks of the test below, one of them 0.9× the other: the smaller grain is the
     # slave whatever its index. B (a node 0.05 R into A) smaller: the overlap is found in
-    # both orders; A smaller (its nodes ≥ 0.16 R outside B): in neither. Tolerance as below.
+    # both orders; A smaller (its nodes ≥ 0.16 R outside B): in neither. Tolerance: the
+    # bilinear error h²/(2 r) of the exact SDF, as below, at the smaller radius r = 0.9 R.
     big, small = disk(R, n_nodes=6, spacing=R / 40), disk(0.9 * R, n_nodes=6, spacing=R / 40)
     ta, tb = (big, small) if smaller == "B" else (small, big)
     tmpl = stack([ta, tb])
