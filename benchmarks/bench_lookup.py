@@ -1,25 +1,34 @@
-"""Level-set lookups/s: granjax's interpolation against a tight compiled C loop (one core).
+"""Level-set lookups/s: granjax's interpolation against tight compiled C loops (one core).
 
-Both evaluate the same bilinear Φ and ∇Φ of one 2D template grid at the same random
-body-frame points (float32 and float64), in one command:
+All evaluate the same bilinear Φ and ∇Φ of one 2D template grid at the same random
+body-frame points (float32 and float64), in one command, timed in interleaved rounds:
 
-* ``C``: a plain ``-O3 -march=native`` loop (gcc, built here into a temp dir, called
-  through ctypes), one thread — the issue's reference (~6e8 lookups/s/core);
-* ``granjax lookup``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (the per-point
+* ``C AoS``: a plain ``-O3 -march=native`` loop (gcc, built here into a temp dir, called
+  through ctypes), one thread, points and results interleaved ([N, 2] → [N, 3]); gcc
+  leaves it scalar (its clamps are branches);
+* ``C SoA``: the same lookups over separate coordinate and result arrays, clamps written
+  as min/max and 1/h multiplied: gcc vectorises it (AVX2 gathers), the tightest loop of
+  the two and the reference the ratios are taken against (the issue's "~6e8 lookups/s on
+  one core" is of this kind);
+* ``granjax packed``: ``contact.phi_lookup_linear`` as the narrow phase runs it per
+  culled-in node with the linear interpolant: structure of arrays, one row of the
+  `coefficient_table` per point where `use_coefficient_table` picks it, Φ and ∇Φ written
+  to one [d + 1, N] buffer (`contact.narrow_phase`'s ``packed_lookup``); also without the
+  table (2^d scalar corner gathers), and with Φ [N] and ∇Φ [N, 2] returned separately
+  (XLA gives each output its own fusion);
+* ``granjax vmap``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (the per-point
   form, used with the smooth interpolant);
-* ``granjax batched``: ``contact.phi_lookup_linear`` (structure of arrays: what the narrow
-  phase runs per culled-in node with the linear interpolant), *packed* as the narrow phase
-  evaluates it (corner table, Φ and ∇Φ written to one [N, 3] buffer like the C loop's) and
-  with *separate outputs* (Φ [N], ∇Φ [N, 2]: XLA gives each output its own fusion);
 * ``granjax narrow phase``: lookups per second inside a full node-law force evaluation
   (`contact.narrow_phase` on a dense 2D lattice of 900 disks), i.e. with the culling,
   compaction, frame transforms and segment sums around each lookup.
 
-XLA may use both cores for the vmapped lookup; the C loop is single-threaded, so the
-ratio is per process, not per core (stated in the output). For a per-core ratio pin the
-command to one core:
+The default 2^17 points are the size of a narrow phase's node buffers (10^4–10^5 slots).
+At 2^20 points each granjax call allocates a fresh 25 MB result in float64, and in some
+processes the page faults of that allocation halve its rate (session 22); ``--points``
+sets the size. XLA may use both cores; the C loops are single-threaded, so for the
+per-core ratio (the issue's) pin the command to one core:
 
-    python benchmarks/bench_lookup.py [--points 1048576]
+    python benchmarks/bench_lookup.py [--points 131072]
     taskset -c 0 python benchmarks/bench_lookup.py
 """
 
@@ -58,6 +67,29 @@ void NAME(const T* phi, int nx, int ny, T ox, T oy, T h, const T* y, long n, T* 
 }
 DEF(float, lookup_f32)
 DEF(double, lookup_f64)
+
+/* structure of arrays, branch-free clamps, 1/h multiplied: gcc -O3 vectorises this one */
+#define SOA(T, NAME) \
+void NAME(const T* restrict phi, int nx, int ny, T ox, T oy, T h, const T* restrict px, \
+          const T* restrict py, long n, T* restrict o0, T* restrict o1, T* restrict o2) { \
+  const T ih = (T)1 / h; \
+  for (long k = 0; k < n; ++k) { \
+    T ux = (px[k] - ox) * ih, uy = (py[k] - oy) * ih; \
+    T cx = ux > 0 ? ux : 0; cx = cx < nx - 1 ? cx : nx - 1; \
+    T cy = uy > 0 ? uy : 0; cy = cy < ny - 1 ? cy : ny - 1; \
+    int i = (int)cx; i = i > nx - 2 ? nx - 2 : i; \
+    int j = (int)cy; j = j > ny - 2 ? ny - 2 : j; \
+    T fx = cx - i, fy = cy - j; \
+    int b = i * ny + j; \
+    T p00 = phi[b], p01 = phi[b + 1], p10 = phi[b + ny], p11 = phi[b + ny + 1]; \
+    T a = p00 + fx * (p10 - p00), bb = p01 + fx * (p11 - p01); \
+    o0[k] = a + fy * (bb - a); \
+    o1[k] = ((1 - fy) * (p10 - p00) + fy * (p11 - p01)) * ih; \
+    o2[k] = (bb - a) * ih; \
+  } \
+}
+SOA(float, soa_f32)
+SOA(double, soa_f64)
 """
 
 
@@ -103,53 +135,67 @@ def run(dtype: str, n_points: int, lib) -> dict:
     rng = np.random.default_rng(0)
     # points spread over the band a partner's culled-in nodes occupy (|y| ≲ r + skin)
     y = rng.uniform(-1.1 * r, 1.1 * r, size=(n_points, 2)).astype(dtype)
+    px, py = np.ascontiguousarray(y[:, 0]), np.ascontiguousarray(y[:, 1])
     out = np.empty((n_points, 3), dtype)
+    soa = np.empty((3, n_points), dtype)
     ct = ctypes.c_float if dtype == "float32" else ctypes.c_double
-    fn = lib.lookup_f32 if dtype == "float32" else lib.lookup_f64
+    sfx = "f32" if dtype == "float32" else "f64"
+    fn, fs = getattr(lib, "lookup_" + sfx), getattr(lib, "soa_" + sfx)
     ptr = lambda a: a.ctypes.data_as(ctypes.POINTER(ct))
     call_c = lambda: fn(ptr(phi), nx, ny, ct(ox), ct(oy), ct(h), ptr(y), ctypes.c_long(n_points),
                         ptr(out))
+    call_soa = lambda: fs(ptr(phi), nx, ny, ct(ox), ct(oy), ct(h), ptr(px), ptr(py),
+                          ctypes.c_long(n_points), ptr(soa[0]), ptr(soa[1]), ptr(soa[2]))
     call_c()
+    call_soa()
+    # same numbers (the interpolant is the same): a check that every loop does the same work
+    # (1/h multiplied instead of divided: an ulp of the gradient, 1e3 × the value's tolerance)
+    tol = 1e-4 if dtype == "float32" else 1e-10
 
+    def agree(name, val, grad):
+        err = float(np.max(np.abs(np.asarray(val) - out[:, 0])))
+        gerr = float(np.max(np.abs(np.asarray(grad) - out[:, 1:])))
+        if err > tol or gerr > 1e3 * tol:
+            raise SystemExit(f"C and {name} lookups disagree: |ΔΦ| {err:.3g}, |Δ∇Φ| {gerr:.3g}")
+        return err
+
+    agree("C SoA", soa[0], soa[1:].T)
     f = jax.jit(jax.vmap(lambda p: contact.phi_value_and_grad(tmpl, 0, p)))
     yj = jnp.asarray(y)
     t0 = time.perf_counter()
     val, grad = jax.block_until_ready(f(yj))
     t_compile = time.perf_counter() - t0
-    # same numbers (the interpolant is the same): a check that both loops do the same work
-    tol = 1e-4 if dtype == "float32" else 1e-10
-    err = float(np.max(np.abs(np.asarray(val) - out[:, 0])))
-    gerr = float(np.max(np.abs(np.asarray(grad) - out[:, 1:])))
-    if err > tol or gerr > 1e3 * tol:
-        raise SystemExit(f"C and granjax lookups disagree: |ΔΦ| {err:.3g}, |Δ∇Φ| {gerr:.3g}")
-    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear):
-    # as there, with the corner table where `use_corner_table` picks it and Φ and ∇Φ packed
-    # into one buffer ([N, 3], the C loop's output), and as Φ [N] and ∇Φ [N, 2] returned
-    # separately (the form measured up to session 16: XLA computes each output in its own
-    # fusion, redoing the interpolation)
-    table = contact.corner_table(tmpl) if contact.use_corner_table(tmpl, n_points) else None
+    err = agree("vmap", val, grad)
+    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear), as
+    # there: the coefficient table where `use_coefficient_table` picks it, Φ and ∇Φ packed
+    # into one [d + 1, N] buffer; without the table; and as Φ [N], ∇Φ [N, 2] returned
+    # separately (the form measured up to session 16: each output is its own fusion)
+    table = (contact.coefficient_table(tmpl) if contact.use_coefficient_table(tmpl, n_points)
+             else None)
 
-    def packed(pts):
-        v, g = contact.phi_lookup_linear(tmpl, None, pts, table, columns=True)
-        return jnp.stack((v,) + g, -1)
+    def packed(pts, tab):
+        v, g = contact.phi_lookup_linear(tmpl, None, pts, tab, columns=True)
+        return jnp.stack((v,) + g)
 
-    fp = jax.jit(packed)
+    fp = jax.jit(lambda pts: packed(pts, table))
+    fn_ = jax.jit(lambda pts: packed(pts, None))
     fb = jax.jit(lambda pts: contact.phi_lookup_linear(tmpl, None, pts))
-    vp = np.asarray(jax.block_until_ready(fp(yj)))
-    vb, gb = jax.block_until_ready(fb(yj))
-    if (float(np.max(np.abs(np.asarray(vb) - out[:, 0]))) > tol
-            or float(np.max(np.abs(vp[:, 0] - out[:, 0]))) > tol
-            or float(np.max(np.abs(vp[:, 1:] - out[:, 1:]))) > 1e3 * tol):
-        raise SystemExit("C and granjax batched lookups disagree")
-    t_c, t_j, t_p, t_b = best_of([call_c, lambda: jax.block_until_ready(f(yj)),
-                                  lambda: jax.block_until_ready(fp(yj)),
-                                  lambda: jax.block_until_ready(fb(yj))])
+    for name, fun in (("packed", fp), ("packed, no table", fn_)):
+        v = np.asarray(jax.block_until_ready(fun(yj)))
+        agree(name, v[0], v[1:].T)
+    agree("separate", *jax.block_until_ready(fb(yj)))
+    t_c, t_s, t_j, t_p, t_n, t_b = best_of([
+        call_c, call_soa, lambda: jax.block_until_ready(f(yj)),
+        lambda: jax.block_until_ready(fp(yj)), lambda: jax.block_until_ready(fn_(yj)),
+        lambda: jax.block_until_ready(fb(yj))])
+    ref = min(t_c, t_s)  # the tighter C loop
     return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,
-            "jax_per_s": n_points / t_j, "jax_compile_s": t_compile,
-            "ratio": (n_points / t_j) / (n_points / t_c), "max_dphi": err,
-            "packed_per_s": n_points / t_p, "packed_ratio": t_c / t_p,
-            "table": table is not None,
-            "batched_per_s": n_points / t_b, "batched_ratio": t_c / t_b}
+            "soa_per_s": n_points / t_s, "ref": "C SoA" if t_s <= t_c else "C AoS",
+            "jax_per_s": n_points / t_j, "jax_compile_s": t_compile, "ratio": ref / t_j,
+            "max_dphi": err, "packed_per_s": n_points / t_p, "packed_ratio": ref / t_p,
+            "packed_aos_ratio": t_c / t_p, "table": table is not None,
+            "notable_per_s": n_points / t_n, "notable_ratio": ref / t_n,
+            "batched_per_s": n_points / t_b, "batched_ratio": ref / t_b}
 
 
 def narrow(dtype: str, steps: int = 20) -> dict:
@@ -179,7 +225,7 @@ def narrow(dtype: str, steps: int = 20) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--points", type=int, default=1 << 20)
+    ap.add_argument("--points", type=int, default=1 << 17)
     ap.add_argument("--dtype", choices=("float32", "float64"))
     ap.add_argument("--what", choices=("lookup", "narrow"), default="lookup")
     a = ap.parse_args()
@@ -187,13 +233,15 @@ def main():
         if a.what == "lookup":
             with tempfile.TemporaryDirectory() as tmp:
                 r = run(a.dtype, a.points, build_c(tmp))
-            print(f"lookup {r['dtype']}: C loop {r['c_per_s']:.3g}/s (1 thread), granjax "
-                  f"vmap {r['jax_per_s']:.3g}/s (compile {r['jax_compile_s']:.2f} s), granjax / C = "
-                  f"{r['ratio']:.2f}; batched, packed (the narrow phase's form"
-                  f"{', corner table' if r['table'] else ''}) {r['packed_per_s']:.3g}/s, "
-                  f"/ C = {r['packed_ratio']:.2f}; batched, separate outputs "
-                  f"{r['batched_per_s']:.3g}/s, / C = {r['batched_ratio']:.2f}  "
-                  f"[max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
+            print(f"lookup {r['dtype']}, {r['points']} points: C AoS {r['c_per_s']:.3g}/s, "
+                  f"C SoA {r['soa_per_s']:.3g}/s (1 thread; ratios against {r['ref']}); "
+                  f"granjax packed (the narrow phase's form"
+                  f"{', coefficient table' if r['table'] else ''}) {r['packed_per_s']:.3g}/s "
+                  f"= {r['packed_ratio']:.2f} (C AoS: {r['packed_aos_ratio']:.2f}); "
+                  f"packed, no table {r['notable_per_s']:.3g}/s = {r['notable_ratio']:.2f}; "
+                  f"separate outputs {r['batched_per_s']:.3g}/s = {r['batched_ratio']:.2f}; "
+                  f"vmap {r['jax_per_s']:.3g}/s = {r['ratio']:.2f} (compile "
+                  f"{r['jax_compile_s']:.2f} s)  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
         else:
             r = narrow(a.dtype)
             print(f"narrow phase {r['dtype']}: {r['ms']:.2f} ms per evaluation, "

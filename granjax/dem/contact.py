@@ -20,7 +20,7 @@ compacted into the ``node_capacity`` slots of a `NodeList`, which later steps
 reuse until some grain has moved or turned a body point by half the skin (the
 narrow phase rebuilds the list itself when it is stale). Each step interpolates
 at the listed nodes only, reading one 2^d (or 4^d for the C¹ interpolant) block
-of the template grids per node (one row of a `corner_table` when that is cheap).
+of the template grids per node (one row of a `coefficient_table` when that is cheap).
 A node with Φ_B < 0 penetrates by pen = −Φ_B and pushes A along ∇Φ_B (the
 exact gradient of the interpolant, so the node law is conservative: force =
 −∂E/∂x with E = ½ k_n pen² w). Node law: each direction contributes ½ of the
@@ -320,29 +320,63 @@ def phi_value_and_grad(templates, t, y, smooth: bool = False):
     return jax.value_and_grad(lambda p: phi_value(templates, t, p, smooth))(y)
 
 
-def corner_table(templates):
+def coefficient_table(templates):
     """[T·G, 2^d]: for every grid point (flattened over the templates' common grid shape G)
-    the level-set values at the 2^d corners of the cell it is the lower corner of, in
-    ``np.ndindex(2, ..., 2)`` order (the last plane per axis repeats its edge; a lookup never
-    reads it, as its cell index is clipped to n − 2). A differentiable function of
-    ``templates.phi``, so gradients with respect to the level-set values flow through it."""
+    the coefficients of the multilinear interpolant on the cell it is the lower corner of,
+    Φ(f) = Σ_S c_S Π_{k ∈ S} f_k with f ∈ [0, 1]^d the point's place in the cell, over the
+    subsets S of the axes (column a is the subset with indicator ``np.ndindex(2, ..., 2)[a]``).
+    c_S = Σ_{c ⊆ S} (−1)^{|S| − |c|} Φ_c is the Möbius inversion of the cell's corner values
+    (2D: c_0 = Φ_00, c_y = Φ_01 − Φ_00, c_x = Φ_10 − Φ_00, c_xy = Φ_11 − Φ_10 − Φ_01 + Φ_00).
+    The last plane per axis repeats its edge; a lookup never reads it, as its cell index is
+    clipped to n − 2. A linear function of ``templates.phi``, so gradients with respect to
+    the level-set values flow through it.
+
+    Why coefficients, not the corner values: each output of a lookup is its own expression
+    in XLA's CPU fusion (`phi_lookup_linear`), and ∂Φ/∂f_k reads only the 2^(d−1)
+    coefficients whose S holds k, with fewer operations than differencing corners: on one
+    core this form is 1.2–1.5× the corner table's rate (docs/benchmarks.md, session 22)."""
     phi = templates.phi
     d = phi.ndim - 1
     g = phi.shape[1:]
     padded = jnp.pad(phi, ((0, 0),) + ((0, 1),) * d, mode="edge")
-    cols = []
-    for off in np.ndindex(*(2,) * d):
+    offs = list(np.ndindex(*(2,) * d))
+    corner = {}
+    for off in offs:
         sl = (slice(None),) + tuple(slice(o, o + g[k]) for k, o in enumerate(off))
-        cols.append(padded[sl].reshape(-1))
-    return jnp.stack(cols, -1)
+        corner[off] = padded[sl].reshape(-1)
+    # c_S by finite differences along the axes in S, one axis at a time (exact in the
+    # corner values' arithmetic: each difference is one subtraction of two coefficients)
+    coef = dict(corner)
+    for k in range(d):
+        coef = {o: (coef[o] - coef[o[:k] + (0,) + o[k + 1:]]) if o[k] else coef[o]
+                for o in offs}
+    return jnp.stack([coef[o] for o in offs], -1)
 
 
-def use_corner_table(templates, n_points: int) -> bool:
-    """Whether the narrow phase builds a `corner_table` for ``n_points`` lookups: when the
-    table (T·G rows, rebuilt at each evaluation) is not much larger than the lookups it
+def use_coefficient_table(templates, n_points: int) -> bool:
+    """Whether the narrow phase builds a `coefficient_table` for ``n_points`` lookups: when
+    the table (T·G rows, rebuilt at each evaluation) is not much larger than the lookups it
     serves. One row gather per point is ~2.5× faster on the CPU than 2^d scalar gathers
-    (3D, 35k points: 1.3 against 3.8 ms with a 19 × 19 × 35 grid)."""
+    (3D, 35k points: 1.3 against 3.8 ms with a 19 × 19 × 35 grid, measured with corner
+    rows)."""
     return int(np.prod(templates.phi.shape)) <= 4 * n_points
+
+
+def _multilinear(coef, f, d, skip=None):
+    """Σ_S coef[S] Π_{k ∈ S, k ≠ skip} f_k over the subsets S (indicator tuples) in ``coef``,
+    nested axis by axis from the last (Horner in each axis)."""
+    cur = dict(coef)
+    for k in reversed(range(d)):
+        if k == skip:
+            continue
+        nxt = {}
+        for o, v in cur.items():
+            key = o[:k] + (0,) + o[k + 1:]
+            v = v * f[k] if o[k] else v
+            nxt[key] = v if key not in nxt else nxt[key] + v
+        cur = nxt
+    (v,) = cur.values()
+    return v
 
 
 def phi_lookup_linear(templates, t, y, table=None, columns: bool = False):
@@ -351,12 +385,12 @@ def phi_lookup_linear(templates, t, y, table=None, columns: bool = False):
 
     Same values and gradients as ``vmap(phi_value_and_grad)`` (tested), computed in
     structure-of-arrays form: the grid corners gathered from the flattened grids (one
-    gather per corner, or with ``table`` = `corner_table` one row of 2^d values per point)
-    and the interpolation and its analytic gradient as elementwise arithmetic on [S]
-    vectors (XLA on the CPU vectorises those, not the reductions over tiny trailing axes
-    that the per-point form lowers to). Outside the valid grid Φ continues as
-    Φ(x_c) + |y − x_c|. ``columns``: ∇Φ as a tuple of d [S] columns instead of [S, d]
-    (the narrow phase's form: no interleaved copy).
+    gather per corner), or with ``table`` = `coefficient_table` one row of 2^d multilinear
+    coefficients per point; the interpolation and its analytic gradient are elementwise
+    arithmetic on [S] vectors (XLA on the CPU vectorises those, not the reductions over
+    tiny trailing axes that the per-point form lowers to). Outside the valid grid Φ
+    continues as Φ(x_c) + |y − x_c|. ``columns``: ∇Φ as a tuple of d [S] columns instead
+    of [S, d] (the narrow phase's form: no interleaved copy).
     """
     s_count, d = y.shape
     phi = templates.phi
@@ -374,27 +408,33 @@ def phi_lookup_linear(templates, t, y, table=None, columns: bool = False):
         base = t.astype(jnp.int32) * int(np.prod(g))
     u = [(y[:, k] - org[k]) / h for k in range(d)]
     uc = [jnp.clip(u[k], 0.0, (n[k] - 1).astype(u[k].dtype)) for k in range(d)]
-    i0 = [jnp.clip(jnp.floor(uc[k]), 0, n[k] - 2).astype(jnp.int32) for k in range(d)]
+    # the cell: uc ≥ 0, so truncation is floor (and cheaper on the CPU: one convert)
+    i0 = [jnp.clip(uc[k].astype(jnp.int32), 0, n[k] - 2) for k in range(d)]
     f = [uc[k] - i0[k] for k in range(d)]
     stride = [int(np.prod(g[k + 1:])) for k in range(d)]
     idx = base + sum(i0[k] * stride[k] for k in range(d))
-    if table is None:
-        corner = {off: flat[idx + sum(o * stride[k] for k, o in enumerate(off))]
-                  for off in np.ndindex(*(2,) * d)}
-    else:  # one row of 2^d corners per point (idx is in range: the cells are clipped)
+    offs = list(np.ndindex(*(2,) * d))
+    if table is not None:  # one row of 2^d coefficients per point (idx is in range)
         rows = table.at[idx].get(mode="promise_in_bounds")
-        corner = {off: rows[:, a] for a, off in enumerate(np.ndindex(*(2,) * d))}
-    # interpolate axis by axis from the last; carry ∂/∂f of the axes already eliminated
-    vals = {off: (corner[off], [None] * d) for off in corner}
-    for k in reversed(range(d)):
-        nxt = {}
-        for off in {o[:k] for o in vals}:
-            (a, ga), (b, gb) = vals[off + (0,)], vals[off + (1,)]
-            grad = [None if ga[m] is None else ga[m] + f[k] * (gb[m] - ga[m]) for m in range(d)]
-            grad[k] = b - a
-            nxt[off] = (a + f[k] * (b - a), grad)
-        vals = nxt
-    value, gf = vals[()]
+        coef = {o: rows[:, a] for a, o in enumerate(offs)}
+        value = _multilinear(coef, f, d)
+        gf = [_multilinear({o: c for o, c in coef.items() if o[k]}, f, d, skip=k)
+              for k in range(d)]
+    else:
+        corner = {off: flat[idx + sum(o * stride[k] for k, o in enumerate(off))]
+                  for off in offs}
+        # interpolate axis by axis from the last; carry ∂/∂f of the axes already eliminated
+        vals = {off: (corner[off], [None] * d) for off in corner}
+        for k in reversed(range(d)):
+            nxt = {}
+            for off in {o[:k] for o in vals}:
+                (a, ga), (b, gb) = vals[off + (0,)], vals[off + (1,)]
+                grad = [None if ga[m] is None else ga[m] + f[k] * (gb[m] - ga[m])
+                        for m in range(d)]
+                grad[k] = b - a
+                nxt[off] = (a + f[k] * (b - a), grad)
+            vals = nxt
+        value, gf = vals[()]
     # d/dy: 1/h per axis inside the grid, 0 along axes where y was clamped (as jnp.clip's
     # derivative); the outside continuation adds h|u − u_c| and its gradient
     e = [u[k] - uc[k] for k in range(d)]
@@ -1361,7 +1401,8 @@ def build_node_list(state, pairs, templates, margin, shift, block_capacity: int,
         pts = _listed_points(jax.lax.stop_gradient(state), pairs, templates,
                              jax.lax.stop_gradient(frames), slot, node,
                              None if shift is None else jax.lax.stop_gradient(shift))
-        table = corner_table(templates) if use_corner_table(templates, cover_capacity) else None
+        table = (coefficient_table(templates)
+                 if use_coefficient_table(templates, cover_capacity) else None)
         phi_s, _ = phi_lookup_linear(templates, pts["th"], pts["y"], table)
         keep = good & (jax.lax.stop_gradient(phi_s) < phi_cut)
     # stage 3 (or the identity): compact the nodes kept into the list
@@ -1486,7 +1527,8 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
 
     def lookup(y):  # (Φ_host, host-frame ∇Φ_host as d columns [S]) at host-frame points y
         if not params.smooth:
-            table = corner_table(templates) if use_corner_table(templates, cap) else None
+            table = (coefficient_table(templates)
+                     if use_coefficient_table(templates, cap) else None)
             return phi_lookup_linear(templates, th_s, y, table, columns=True)
         if templates.n_templates == 1:
             ph, gs = jax.vmap(lambda yy: phi_value_and_grad(templates, 0, yy, True))(y)

@@ -2,6 +2,7 @@
 action–reaction, history carry-over, YADE's one-sided (master–slave) point rule."""
 
 import functools
+import types
 
 import numpy as np
 import jax
@@ -175,14 +176,38 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
     loss = lambda f: lambda ph: jnp.sum(f(tm.replace(phi=ph))[1] ** 2) + jnp.sum(f(tm.replace(phi=ph))[0])
     da, db = jax.grad(loss(batched))(tm.phi), jax.grad(loss(per_point))(tm.phi)
     np.testing.assert_allclose(np.asarray(da), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
-    # the same with the corner table (one row of 2^d corners per point), gradients included
+    # the same with the coefficient table (one row of 2^d multilinear coefficients per
+    # point: the same interpolant in another form), gradients included
     tabled = lambda tmpl: contact.phi_lookup_linear(tmpl, t if nt > 1 else None, y,
-                                                    contact.corner_table(tmpl))
+                                                    contact.coefficient_table(tmpl))
     vc, gc = tabled(tm)
     np.testing.assert_allclose(np.asarray(vc), np.asarray(vb), rtol=0, atol=1e-12 * r)
     np.testing.assert_allclose(np.asarray(gc), np.asarray(gb), rtol=0, atol=1e-12)
     dc = jax.grad(loss(tabled))(tm.phi)
     np.testing.assert_allclose(np.asarray(dc), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_coefficient_table_reproduces_every_cells_corner_values(d, rng):
+    # Σ_S c_S Π_{k∈S} f_k at the 2^d corners f ∈ {0, 1}^d of every cell equals the grid's
+    # corner values (the Möbius inversion is exact up to float64 sums of 2^d terms: 1e-15
+    # of values of order 1), and the 2D coefficients are the textbook bilinear ones.
+    shape = (2, 5, 6, 4)[: d + 1]
+    phi = rng.normal(size=shape)
+    tmpl = types.SimpleNamespace(phi=jnp.asarray(phi))
+    table = np.asarray(contact.coefficient_table(tmpl)).reshape(shape + (2 ** d,))
+    offs = list(np.ndindex(*(2,) * d))
+    cells = (slice(None),) + tuple(slice(0, n - 1) for n in shape[1:])
+    for corner in offs:
+        val = sum(table[cells + (a,)] * np.prod([corner[k] for k in range(d) if o[k]])
+                  for a, o in enumerate(offs))
+        want = phi[(slice(None),) + tuple(slice(c, c + n - 1) for c, n in zip(corner, shape[1:]))]
+        np.testing.assert_allclose(val, want, rtol=0, atol=1e-13)
+    if d == 2:
+        p00, p01, p10, p11 = phi[:, :-1, :-1], phi[:, :-1, 1:], phi[:, 1:, :-1], phi[:, 1:, 1:]
+        np.testing.assert_allclose(table[:, :-1, :-1, 3], p11 - p10 - p01 + p00, atol=1e-13)
+        np.testing.assert_allclose(table[:, :-1, :-1, 1], p01 - p00, atol=1e-13)
+        np.testing.assert_allclose(table[:, :-1, :-1, 2], p10 - p00, atol=1e-13)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
