@@ -23,9 +23,10 @@ body-frame points (float32 and float64), in one command, timed in interleaved ro
   compaction, frame transforms and segment sums around each lookup.
 
 The default 2^17 points are the size of a narrow phase's node buffers (10^4–10^5 slots).
-At 2^20 points each granjax call allocates a fresh 25 MB result in float64, and in some
-processes the page faults of that allocation halve its rate (session 22); ``--points``
-sets the size. XLA may use both cores; the C loops are single-threaded, so for the
+At 2^20 points granjax's rate per point falls, in float64 by 1.6–2× in some processes,
+while the C loops' does not: they write into one preallocated buffer, each XLA call
+into a fresh 25 MB result (a trivial three-row XLA kernel with such a result also runs at
+half its 2^17 rate per point; docs/benchmarks.md, session 22). ``--points`` sets the size. XLA may use both cores; the C loops are single-threaded, so for the
 per-core ratio (the issue's) pin the command to one core:
 
     python benchmarks/bench_lookup.py [--points 131072]
