@@ -195,8 +195,8 @@ def traction(pen, k_n, alpha: float):
     return t, dt, jnp.where(pos, k_n * ps ** (alpha + 1.0) / (alpha + 1.0), 0.0)
 
 
-def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, *, k_ratio, mu, e_n, e_t, dt,
-             increment=True):
+def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, w_sum=None, *, k_ratio, mu, e_n, e_t,
+             dt, increment=True):
     """Damped normal + tangential force on body a of one contact (unbatched).
 
     Args:
@@ -204,8 +204,13 @@ def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, *, k_ratio, mu, e_n, e_t,
       k_eff: dF/dδ, N/m. delta: overlap measure (deepest penetration), m.
       v_rel: [d] velocity of a minus velocity of b at the contact point, m/s.
       m_eff: reduced mass, kg. ft_old: [d] tangential spring force history, N.
+      w_sum: ω_a + ω_b, world angular velocities (3D: [3], rad/s; a wall's ω is 0), or
+        None. In 3D the stored spring turns with the contact about the normal by
+        ½ dt n·(ω_a + ω_b) each step (the twist of YADE's ScGeom and Šmilauer's thesis),
+        so a pair spinning rigidly about its normal carries its shear force with it.
+        In 2D ω is normal to the plane, so there is no twist (ignored).
       k_ratio: k_s / k_n. mu: friction coefficient. e_n, e_t: restitutions.
-      increment: add −K_t v_t dt to the spring (False: re-evaluate without
+      increment: add −K_t v_t dt to the spring and twist it (False: re-evaluate without
         advancing the history, used to refresh forces of a given state).
     Returns: (force [d] on a, new history [d], |F_n|, |F_t|).
     """
@@ -223,6 +228,10 @@ def pair_law(f_el, k_eff, delta, v_rel, m_eff, ft_old, *, k_ratio, mu, e_n, e_t,
     proj = ft_old - jnp.dot(ft_old, n) * n
     ft = proj * _safe_div(old_len, _safe_norm(proj))
     if increment:
+        if w_sum is not None and n.shape[-1] == 3:
+            # exact rotation about n (ft ⊥ n here): ft cos θ + (n × ft) sin θ
+            theta = 0.5 * dt * jnp.dot(w_sum, n)
+            ft = jnp.cos(theta) * ft + jnp.sin(theta) * jnp.cross(n, ft)
         ft = ft - k_t * v_t * dt
     c_t = damping_beta(e_t, p_eff) * safe_sqrt(m_eff * k_t)
     f_t = ft - c_t * v_t

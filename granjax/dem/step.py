@@ -129,12 +129,15 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     # no row is computed at a promoted precision.
     npair = pairs.shape[0]
     law_rows = lambda *a: jax.vmap(lambda *r: laws.pair_law(*r[:-1], mu=r[-1], **law))(*a)
-    rows = [(g.f_el, g.k_eff, g.delta, vi - vj, m_eff, contacts.ft,
+    # ω_a + ω_b turns the stored shear spring about the normal (3D twist, `pair_law`)
+    rows = [(g.f_el, g.k_eff, g.delta, vi - vj, m_eff, contacts.ft, w_world[ic] + w_world[jc],
              jnp.broadcast_to(params.mu, (npair,)))]
     if nw > 0:
         flat = lambda a: a.reshape((n * nw,) + a.shape[2:])
+        w_wall = jnp.broadcast_to(w_world[:, None], (n, nw) + w_world.shape[1:])
         rows.append((flat(wg.f_el), flat(wg.k_eff), flat(wg.delta), flat(vw), flat(m_w),
-                     flat(contacts.wall_ft), jnp.broadcast_to(params.mu_wall, (n * nw,))))
+                     flat(contacts.wall_ft), flat(w_wall),
+                     jnp.broadcast_to(params.mu_wall, (n * nw,))))
     if len(rows) == 2 and all(a.dtype == b.dtype for a, b in zip(*rows)):
         outs = law_rows(*(jnp.concatenate(a) for a in zip(*rows)))
         f_pair, ft, fn, fts = (a[:npair] for a in outs)

@@ -116,6 +116,41 @@ def test_energy_drift_scales_as_dt_squared():
     assert 1.7 < slope < 2.3, (slope, errs)  # second order
 
 
+def test_shear_spring_turns_with_a_pair_spinning_about_its_normal():
+    # Two touching spheres spin together at Ω about their line of centres (the contact
+    # normal): seen from the grains nothing changes, so their stored shear spring must
+    # turn with them, by Ω t about n (the twist term of `laws.pair_law`, as YADE's
+    # ScGeom). The grains are heavy (ρ = 1e6 kg/m³) so the normal force and the spring's
+    # torque barely move them in 100 steps. The node law's normal wobbles by a few degrees
+    # as the nodes turn past the contact, and projecting the spring onto the moving
+    # tangent plane turns it by ≤ 3e-4 rad here (measured; 3e-3 rad with the point law's
+    # single-node normal): 0.01 rad bounds that, where a spring fixed in the world frame
+    # (no twist) is off by Ω t = 1 rad at the end.
+    tmpl = sphere(R, n_nodes=402, density=1e6)
+    omega, dt, n_steps = 1e4, 1e-6, 100
+    x = np.array([[0.0, 0.0, 0.0], [2 * R - 2e-2 * R, 0.0, 0.0]])
+    s = dem.init_state(x, tmpl, w=np.array([[omega, 0.0, 0.0], [omega, 0.0, 0.0]]))
+    p = dem.make_params(3, dt=dt, k_n=1e9, mu=0.5, gravity=np.zeros(3))
+    c = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(s, p)
+    fn = float(dem.contact_forces(s, c, tmpl, p).normal[0])
+    assert fn > 0  # the spheres touch
+    ft0 = np.array([0.0, 1e-2 * fn, 0.0])  # ⊥ n = x̂, far below μ F_n
+    c = c.replace(ft=c.ft.at[0].set(ft0))
+
+    def body(carry, _):
+        s, c = dem.step(*carry, tmpl, p)
+        return (s, c), c.ft[0]
+
+    (s, c), ft = jax.jit(lambda s, c: jax.lax.scan(body, (s, c), None, n_steps))(s, c)
+    ft = np.asarray(ft)
+    assert not bool(c.stale) and not bool(c.overflow)
+    angle = np.unwrap(np.arctan2(ft[:, 2], ft[:, 1]))  # about +x, from +y towards +z
+    want = omega * dt * np.arange(1, n_steps + 1)
+    assert np.abs(angle - want).max() < 1e-2
+    # the spring is only carried, not stretched: v_t at the contact is ~0 (spin about n)
+    np.testing.assert_allclose(np.linalg.norm(ft, axis=1), np.linalg.norm(ft0), rtol=1e-3)
+
+
 def test_torque_free_asymmetric_body():
     # A free rigid body with principal moments I = (1, 2, 3)·ρ k: ω_b(t) must follow
     # Euler's equations I ω̇ = (Iω) × ω and L_world must stay constant.

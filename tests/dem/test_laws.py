@@ -66,3 +66,31 @@ def test_traction_hertz_and_linear():
     np.testing.assert_allclose(t, 3.0 * pen**1.5)
     np.testing.assert_allclose(dt, [0.0, 4.5 * 0.5**0.5, 4.5 * 2**0.5])
     np.testing.assert_allclose(e, 3.0 * pen**2.5 / 2.5)
+
+
+def test_shear_spring_twists_about_the_normal_by_the_mean_spin(rng):
+    # 3D: the stored spring ft ⊥ n turns about n by θ = ½ dt n·(ω_a + ω_b) before the
+    # increment (YADE's ScGeom twist), an exact rotation: with v_rel = 0 the new spring is
+    # R_n(θ) ft, its length kept, to float64 round-off (1e-15 of |ft|); spin components
+    # normal to n do not twist it. Without ``increment`` (a refresh of a given state) and
+    # in 2D (ω normal to the plane) there is no twist.
+    law = dict(k_ratio=0.5, mu=0.5, e_n=1.0, e_t=1.0, dt=1e-4)
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    ft = np.cross(n, rng.normal(size=3))  # ⊥ n
+    ft *= 0.1 / np.linalg.norm(ft)  # |ft| = 0.1 N ≪ μ |F_n| = 5 N: no slip
+    spin = 700.0
+    w_sum = spin * n + np.cross(n, rng.normal(size=3)) * 50.0  # + a part ⊥ n
+    args = (jnp.asarray(10.0 * n), 1e4, 1e-3, jnp.zeros(3), 1.0, jnp.asarray(ft))
+    _, new, _, _ = laws.pair_law(*args, jnp.asarray(w_sum), **law)
+    th = 0.5 * law["dt"] * spin
+    want = np.cos(th) * ft + np.sin(th) * np.cross(n, ft)
+    np.testing.assert_allclose(np.asarray(new), want, rtol=0, atol=1e-15)
+    assert abs(np.linalg.norm(np.asarray(new)) - 0.1) < 1e-15
+    _, same, _, _ = laws.pair_law(*args, jnp.asarray(w_sum), increment=False, **law)
+    np.testing.assert_allclose(np.asarray(same), ft, rtol=0, atol=1e-15)
+    _, none, _, _ = laws.pair_law(*args, None, **law)
+    np.testing.assert_allclose(np.asarray(none), ft, rtol=0, atol=1e-15)
+    a2 = (jnp.asarray([10.0, 0.0]), 1e4, 1e-3, jnp.zeros(2), 1.0, jnp.asarray([0.0, 0.1]))
+    _, f2, _, _ = laws.pair_law(*a2, jnp.asarray(spin), **law)
+    np.testing.assert_allclose(np.asarray(f2), [0.0, 0.1], rtol=0, atol=1e-15)
