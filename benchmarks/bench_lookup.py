@@ -179,15 +179,15 @@ def run(dtype: str, n_points: int, lib) -> dict:
         return jnp.stack((v,) + g)
 
     fp = jax.jit(lambda pts: packed(pts, table))
-    fn_ = jax.jit(lambda pts: packed(pts, None))
+    fnt = jax.jit(lambda pts: packed(pts, None))
     fb = jax.jit(lambda pts: contact.phi_lookup_linear(tmpl, None, pts))
-    for name, fun in (("packed", fp), ("packed, no table", fn_)):
+    for name, fun in (("packed", fp), ("packed, no table", fnt)):
         v = np.asarray(jax.block_until_ready(fun(yj)))
         agree(name, v[0], v[1:].T)
     agree("separate", *jax.block_until_ready(fb(yj)))
     t_c, t_s, t_j, t_p, t_n, t_b = best_of([
         call_c, call_soa, lambda: jax.block_until_ready(f(yj)),
-        lambda: jax.block_until_ready(fp(yj)), lambda: jax.block_until_ready(fn_(yj)),
+        lambda: jax.block_until_ready(fp(yj)), lambda: jax.block_until_ready(fnt(yj)),
         lambda: jax.block_until_ready(fb(yj))])
     ref = min(t_c, t_s)  # the tighter C loop
     return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,

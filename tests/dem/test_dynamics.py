@@ -147,7 +147,9 @@ def test_shear_spring_turns_with_a_pair_spinning_about_its_normal():
     angle = np.unwrap(np.arctan2(ft[:, 2], ft[:, 1]))  # about +x, from +y towards +z
     want = omega * dt * np.arange(1, n_steps + 1)
     assert np.abs(angle - want).max() < 1e-2
-    # the spring is only carried, not stretched: v_t at the contact is ~0 (spin about n)
+    # the spring is only carried, not stretched: v_t at the contact is ~0 (spin about n);
+    # the spring's own torque rolls the heavy grains a little (|ft| changed by 1.1e-4
+    # relative, measured), so 1e-3 bounds it
     np.testing.assert_allclose(np.linalg.norm(ft, axis=1), np.linalg.norm(ft0), rtol=1e-3)
 
 
