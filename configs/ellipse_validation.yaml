@@ -1,6 +1,6 @@
 # Frictionless-ellipse validation (§5.5, fig 5.8), reduced to run on a 2-core CPU:
 # 200 grains per packing (thesis: 900), 4 aspect ratios, 2 seeds (thesis: 5).
-job: experiments.ellipse_validation:JOB
+job: ellipse_validation
 aspect_ratios: [1.0, 0.7, 0.5, 0.3]
 n_grains: 200
 n_nodes: 64

@@ -1,6 +1,6 @@
 # Frictionless-ellipse validation (§5.5, fig 5.8) at thesis size: 900 identical
 # ellipses of area 6 m² per packing in the 108 m box, 15 per row at 6 m, A = 1.0 … 0.2.
-job: experiments.ellipse_validation:JOB
+job: ellipse_validation
 aspect_ratios: [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.25]
 n_grains: 900
 n_nodes: 100

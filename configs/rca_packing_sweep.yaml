@@ -4,7 +4,7 @@
 # = 900 grains per packing, 5 seeds, every reached grid point): a 3 x 3 sub-grid at C = 0.9
 # (R 0.3/0.5/0.7, A 0.3/0.6/0.9), 3 clones x 15 grains = 45 grains per packing, 1 seed, a box
 # 32 m wide (5 grains per 6 m gas-state row) and an RVE of 10 m. Grains keep the thesis area 6 m^2.
-job: experiments.rca_packing_sweep:RCA_PACKING_JOB
+job: rca_packing_sweep
 library: ""
 shapes_per_packing: 3
 min_shapes: 3

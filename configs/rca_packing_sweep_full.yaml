@@ -2,7 +2,7 @@
 # of a full cloning sweep (configs/rca_sweep_full.yaml) with >= 10 successful clones, 10 distinct
 # clones x 90 grains = 900 grains of area 6 m^2 rain into the 108 m box of Table 5.1; 5 seeds.
 #   granjax run configs/rca_packing_sweep_full.yaml --set library=RUNS/rca_sweep-.../library.npz
-job: experiments.rca_packing_sweep:RCA_PACKING_JOB
+job: rca_packing_sweep
 library: ""
 shapes_per_packing: 10
 min_shapes: 10

@@ -4,13 +4,11 @@
 # and 0.3 in A (0.4, 0.7, 1.0), C at the thesis step 0.1 (0.7 … 1.0); 1 realisation per point
 # instead of 10 (60 clones instead of 3,240); at most 100 GA generations instead of 500, so
 # targets that need many generations count as failures here. Everything else is the thesis GA.
-job: experiments.rca_sweep:RCA_SWEEP_JOB
+job: rca_sweep
 R: [0.2, 1.0, 0.2]       # first, last, step
 C: [0.7, 1.0, 0.1]
 A: [0.4, 1.0, 0.3]
 realisations: 1
 seed: 0
 batch_size: 64           # GAs in lockstep: one vectorised cost call per generation for all
-max_generations: 100
-population: 50
-tolerance: 0.0005
+ga: {max_generations: 100, population: 50, tolerance: 0.0005}   # granjax.cloning.GAParams

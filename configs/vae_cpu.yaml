@@ -18,12 +18,12 @@ model:
   widths: [8, 16, 32, 64, 128]
   hidden: 256
   latent_dim: 20
-optim:
+checkpoint_every: 5       # epochs between checkpoints
+optim:                   # granjax.latent.TrainConfig
   epochs: 15
   batch_size: 16
   learning_rate: 0.003
   beta: 1.0
-  checkpoint_every: 5
 pixel_size: 0.045        # m per pixel of decoded grains (§5.2)
 n_rca: 60
 physicality_directions: 24

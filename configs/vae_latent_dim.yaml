@@ -14,10 +14,10 @@ model:
   widths: [8, 16, 32, 64, 128]
   hidden: 256
   latent_dim: 20         # replaced by each entry of latent_dims
-optim:
+checkpoint_every: 10      # epochs between checkpoints
+optim:                   # granjax.latent.TrainConfig
   epochs: 10
   batch_size: 16
   learning_rate: 0.003
-  checkpoint_every: 10
 latent_dims: [2, 4, 8, 12, 16, 20, 32]   # the issue's list; ≈ 2 min per d for 1,000 images on 2 cores
 n_rca: 60

@@ -13,12 +13,12 @@ model:
   widths: [64, 128, 256, 512, 1024]
   hidden: 2048
   latent_dim: 20
-optim:
+checkpoint_every: 5       # epochs between checkpoints
+optim:                   # granjax.latent.TrainConfig
   epochs: 100
   batch_size: 64
   learning_rate: 0.001
   beta: 1.0
-  checkpoint_every: 5
 pixel_size: 0.045
 n_rca: 500
 physicality_directions: 256

@@ -1,4 +1,5 @@
-"""Command line: ``granjax run [CONFIG] [--out DIR] [--set key=value ...]``, ``granjax list`` (SPEC X2).
+"""Command line: ``granjax run [CONFIG] [--out DIR] [--set key=value ...]``, ``granjax list``,
+``granjax defaults JOB`` (SPEC X2); the jobs are those of `granjax.jobs`.
 
 ``granjax run`` with no config runs ``configs/quickstart.yaml``: the file named
 by ``$GRANJAX_QUICKSTART`` if set, else ``configs/quickstart.yaml`` under the
@@ -19,7 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from granjax._cache import enable_compile_cache
+from granjax import enable_compile_cache
 from granjax.io.config import ConfigError, describe, dump_config
 
 __all__ = ["main"]
@@ -44,17 +45,19 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``granjax`` command; returns the exit code."""
-    from granjax.io import jobs
+    from granjax import jobs
 
     args = _parser().parse_args(argv)
     try:
         if args.command == "list":
-            for spec in jobs.list_jobs():
-                print(f"{spec.name:12s} {spec.doc}")
+            names = jobs.list_jobs()
+            width = max(len(n) for n, _ in names)
+            for name, doc in names:
+                print(f"{name:{width}s}  {doc}")
             return 0
         if args.command == "defaults":
             spec = jobs.get_job(args.job)
-            print(dump_config(spec.schema(), job=spec.name), end="")
+            print(dump_config(spec.schema(), job=args.job), end="")
             print("# schema:\n" + "\n".join("# " + line for line in describe(spec.schema).splitlines()))
             return 0
         if args.resume and args.config:

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from granjax.cli import main
-from granjax.io import default_config_path, load_run, read_yaml
-from granjax.io.jobs import QUICKSTART_ENV
+from granjax.io import load_run, read_yaml
 from granjax.io.vtk import read_vtp
+from granjax.jobs import QUICKSTART_ENV, default_config_path
 
 REPO = Path(__file__).resolve().parents[1]
 # disk() builds float32 arrays under the default precision; a relative error of
@@ -35,7 +35,8 @@ TOY = '''
 from dataclasses import dataclass
 import time
 import jax, jax.numpy as jnp
-from granjax.io import param, register_job
+from granjax.io import param
+from granjax.jobs import register_job
 
 @dataclass(frozen=True)
 class WalkConfig:
@@ -177,8 +178,8 @@ def test_default_is_the_repository_quickstart(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no configs/ here: falls back to the checkout's file
     path = default_config_path()
     assert path == REPO / "configs" / "quickstart.yaml"
-    from granjax.io.jobs import _resolve_config
-    job, spec, cfg = _resolve_config(path, [])  # validates (and checks) without running
+    from granjax.jobs import resolve_config
+    job, spec, cfg = resolve_config(path)  # validates (and checks) without running
     assert job == spec.name
     monkeypatch.setenv(QUICKSTART_ENV, str(tmp_path / "nope.yaml"))
     with pytest.raises(ValueError, match="does not exist"):
@@ -277,16 +278,15 @@ def test_sigterm_kill_then_resume(tmp_path, toy_module):
                                   load_run(out / "ref").arrays["final"]["x"])
 
 
-def test_failed_job_records_traceback(tmp_path, toy_module, capsys, monkeypatch):
+def test_failed_job_records_traceback(tmp_path, toy_module, capsys):
 
     def boom(*a, **k):
         raise RuntimeError("engine exploded")
 
-    from granjax.io import jobs
-    spec = jobs.get_job("toy_walk")
-    monkeypatch.setitem(jobs._REGISTRY, "toy_walk", type(spec)(name="toy_walk", func=boom, schema=spec.schema))
+    from granjax.jobs import get_job, register_job
+    register_job("toy_boom", schema=get_job("toy_walk").schema)(boom)
     cfg = tmp_path / "walk.yaml"
-    cfg.write_text("job: toy_walk\n")
+    cfg.write_text("job: toy_boom\n")
     out = tmp_path / "runs"
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 1
     run = load_run(only_run(out))
@@ -296,7 +296,7 @@ def test_failed_job_records_traceback(tmp_path, toy_module, capsys, monkeypatch)
 
 def test_progress_line_format():
     import io
-    from granjax.io import Progress
+    from granjax.jobs import Progress
 
     buf = io.StringIO()  # not a terminal: one full line per update
     prog = Progress("pack", stream=buf, log_interval=0.0)

@@ -1,20 +1,20 @@
-"""Configs, run folders, jobs and file export (SPEC X1–X4).
+"""Configs, run folders and file export (SPEC X1–X4): the bottom floor of granjax's orchestration.
 
-Run folders are read with `load_run(path)`; configs are validated frozen
-dataclasses (`param`, `load_config`, `ConfigError`); jobs are registered with
-`register_job` and run with `run_config` (the library form of ``granjax run``).
+`granjax.io.config` validates YAML configs into frozen dataclasses (`param`,
+`load_config`, `ConfigError`); `granjax.io.results` writes run folders
+atomically and reads them back (`create_run`, `load_run`, checkpoints);
+`granjax.io.vtk` exports grains and contacts for ParaView. It imports nothing
+from the rest of granjax: the library (`granjax.packing`, `granjax.latent`, …)
+uses it, and the jobs that ``granjax run`` runs live one floor up in `granjax.jobs`.
 """
 
-from granjax.io.config import (ConfigError, apply_overrides, describe, dump_config, from_dict,
+from granjax.io.config import (ConfigError, apply_overrides, check_fields, describe, dump_config, from_dict,
                                load_config, param, read_yaml, to_dict)
-from granjax.io.jobs import (JobSpec, Progress, default_config_path, get_job, list_jobs, register_job,
-                             run_config)
 from granjax.io.results import (Run, RunFolder, create_run, latest_checkpoint, load_checkpoint, load_run,
                                 save_checkpoint)
 
 __all__ = [
-    "ConfigError", "JobSpec", "Progress", "Run", "RunFolder", "apply_overrides", "create_run",
-    "default_config_path", "describe", "dump_config", "from_dict", "get_job", "latest_checkpoint",
-    "list_jobs", "load_checkpoint", "load_config", "load_run", "param", "read_yaml", "register_job",
-    "run_config", "save_checkpoint", "to_dict",
+    "ConfigError", "Run", "RunFolder", "apply_overrides", "check_fields", "create_run", "describe",
+    "dump_config", "from_dict", "latest_checkpoint", "load_checkpoint", "load_config", "load_run",
+    "param", "read_yaml", "save_checkpoint", "to_dict",
 ]

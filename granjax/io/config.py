@@ -20,6 +20,13 @@ duplicate key raises `ConfigError` naming the key path, where it came from
 (the file or the ``--set`` override) and what is allowed. `dump_config` writes
 a resolved config back to YAML that loads to an equal object.
 
+A library parameter dataclass can be a config section as it is: its fields
+carry the same `param` metadata, its ``__post_init__`` calls `check_fields`
+(the ranges are written once, on the field), and the job that uses it as a
+section leaves out the fields it sets itself with ``exclude``::
+
+    setup: Pluviation = param(default_factory=Pluviation, exclude=("dim",))
+
 Accepted types: bool, int, float, str, ``Literal[...]``, ``X | None``,
 ``tuple[X, ...]``, ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses and
 ``Any``. Numbers written like ``1e11`` (which YAML 1.1 reads as a string) are
@@ -41,7 +48,7 @@ from typing import Any, Iterable, Literal, Mapping
 import yaml
 
 __all__ = [
-    "ConfigError", "apply_overrides", "describe", "dump_config", "from_dict", "load_config",
+    "ConfigError", "apply_overrides", "check_fields", "describe", "dump_config", "from_dict", "load_config",
     "param", "parse_override", "read_yaml", "to_dict", "validate_value",
 ]
 
@@ -50,7 +57,7 @@ class ConfigError(ValueError):
     """A config is invalid: names the key path, the source (file or ``--set``) and what is allowed."""
 
     def __init__(self, message: str, *, key: str = "", source: str = "", allowed: str = ""):
-        self.key, self.source, self.allowed = key, source, allowed
+        self.message, self.key, self.source, self.allowed = message, key, source, allowed
         where = f"{source}: " if source else ""
         what = f"key '{key}': " if key else ""
         tail = f" (allowed: {allowed})" if allowed else ""
@@ -60,15 +67,60 @@ class ConfigError(ValueError):
 def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
           ge: float | None = None, gt: float | None = None, le: float | None = None,
           lt: float | None = None, choices: Iterable[Any] | None = None, unit: str = "",
-          help: str = "") -> Any:
-    """A dataclass field with validation metadata (range bounds, choices, unit, help text)."""
+          help: str = "", exclude: Iterable[str] = ()) -> Any:
+    """A dataclass field with validation metadata (range bounds, choices, unit, help text).
+
+    ``exclude``: for a field whose type is a dataclass (a section), the names of
+    that dataclass's fields that are not config keys here (the job sets them;
+    they keep their defaults when the config is read, and are neither dumped
+    nor described).
+    """
     meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "unit": unit, "help": help,
-            "choices": None if choices is None else tuple(choices)}
+            "choices": None if choices is None else tuple(choices), "exclude": tuple(exclude)}
     if default is not dataclasses.MISSING and default_factory is not dataclasses.MISSING:
         raise ValueError("param(): give default or default_factory, not both")
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+def _expected(meta: Mapping) -> str:
+    """The allowed values of a field as ``> 0``, ``in (0, 1]``, ``one of 2, 3``."""
+    lo = [f"{op} {meta[k]:g}" for k, op in (("ge", ">="), ("gt", ">")) if meta.get(k) is not None]
+    hi = [f"{op} {meta[k]:g}" for k, op in (("le", "<="), ("lt", "<")) if meta.get(k) is not None]
+    parts = [f"in {_range_text(meta)}"] if lo and hi else lo + hi
+    if meta.get("choices") is not None:
+        parts.append(f"one of {_choices_text(meta)}")
+    return " and ".join(parts)
+
+
+def _outside(v, meta: Mapping) -> bool:
+    try:
+        return bool((meta.get("ge") is not None and not v >= meta["ge"])
+                    or (meta.get("gt") is not None and not v > meta["gt"])
+                    or (meta.get("le") is not None and not v <= meta["le"])
+                    or (meta.get("lt") is not None and not v < meta["lt"])
+                    or (meta.get("choices") is not None and v not in meta["choices"]))
+    except TypeError:  # not comparable with the bounds: not an allowed value
+        return True
+
+
+def check_fields(obj) -> None:
+    """Check every field of a dataclass instance against its `param` range and choices.
+
+    For the ``__post_init__`` of a parameter dataclass, so that the range written
+    on a field is the one both the config loader and direct construction apply.
+    None passes (for ``X | None`` fields); each element of a tuple or list is
+    checked. Raises ``ValueError("Class.field = value: expected > 0")``.
+    """
+    for f in dataclasses.fields(obj):
+        meta = f.metadata
+        if not meta or not _expected(meta):
+            continue
+        value = getattr(obj, f.name)
+        items = value if isinstance(value, (tuple, list)) else (value,)
+        if any(v is not None and _outside(v, meta) for v in items):
+            raise ValueError(f"{type(obj).__name__}.{f.name} = {value!r}: expected {_expected(meta)}")
 
 
 # --------------------------------------------------------------------------- YAML
@@ -259,8 +311,9 @@ def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx):
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ctx.fail(path, f"must be a mapping (section), got {type(value).__name__}",
-                           "keys " + ", ".join(f.name for f in dataclasses.fields(tp)))
-        return _from_mapping(tp, value, path, ctx)
+                           "keys " + ", ".join(f.name for f in dataclasses.fields(tp)
+                                               if f.name not in (meta.get("exclude") or ())))
+        return _from_mapping(tp, value, path, ctx, meta.get("exclude") or ())
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ctx.fail(path, f"must be a list, got {type(value).__name__} {value!r}", _type_name(tp))
@@ -335,11 +388,14 @@ def _check_range(v, meta, path, ctx, unit):
         raise ctx.fail(path, f"value {v!r} is not one of the choices", _choices_text(meta))
 
 
-def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx):
+def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx, exclude: Iterable[str] = ()):
     hints = typing.get_type_hints(schema)
-    fields = {f.name: f for f in dataclasses.fields(schema) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(schema) if f.init and f.name not in exclude}
     for k in data:
         if k not in fields:
+            if k in exclude:
+                raise ctx.fail(path + (str(k),), "is not a config key here (the job sets it)",
+                               "keys " + ", ".join(fields))
             close = difflib.get_close_matches(str(k), list(fields), n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
             raise ctx.fail(path + (str(k),), f"unknown key{hint}", "keys " + ", ".join(fields))
@@ -376,7 +432,7 @@ def validate_value(tp, value, *, key: str, source: str = "", **meta):
     Raises ConfigError naming ``key`` and ``source``; TypeError if ``tp`` is not a
     supported config type.
     """
-    full = {"ge": None, "gt": None, "le": None, "lt": None, "choices": None, "unit": "", **meta}
+    full = {"ge": None, "gt": None, "le": None, "lt": None, "choices": None, "unit": "", "exclude": (), **meta}
     return _convert(tp, value, full, (key,), _Ctx(source, {}))
 
 
@@ -395,12 +451,16 @@ def load_config(path: str | Path, schema, overrides: Iterable[str] = (), *, igno
 # --------------------------------------------------------------------------- dumping
 
 
-def to_dict(cfg) -> Any:
-    """A config dataclass (or nested value) as plain YAML-safe Python data."""
+def to_dict(cfg, exclude: Iterable[str] = ()) -> Any:
+    """A config dataclass (or nested value) as plain YAML-safe Python data.
+
+    Fields named in ``exclude`` (and in a section field's ``param(exclude=...)``) are left out.
+    """
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
-        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+        return {f.name: to_dict(getattr(cfg, f.name), f.metadata.get("exclude", ()))
+                for f in dataclasses.fields(cfg) if f.name not in exclude}
     if isinstance(cfg, (list, tuple)):
-        return [to_dict(v) for v in cfg]
+        return [to_dict(v, exclude) for v in cfg]
     if isinstance(cfg, dict):
         return {k: to_dict(v) for k, v in cfg.items()}
     if isinstance(cfg, Path):
@@ -416,11 +476,13 @@ def dump_config(cfg, *, job: str | None = None) -> str:
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
 
 
-def describe(schema, indent: int = 0) -> str:
+def describe(schema, indent: int = 0, exclude: Iterable[str] = ()) -> str:
     """Human-readable listing of a schema: key, type, default, range / choices, unit, help."""
     lines = []
     hints = typing.get_type_hints(schema)
     for f in dataclasses.fields(schema):
+        if f.name in exclude or not f.init:
+            continue
         tp = hints[f.name]
         meta = f.metadata
         if f.default is not dataclasses.MISSING:
@@ -439,9 +501,9 @@ def describe(schema, indent: int = 0) -> str:
             text += f"  # {meta['help']}"
         lines.append(text.rstrip())
         if dataclasses.is_dataclass(tp):
-            lines.append(describe(tp, indent + 2))
+            lines.append(describe(tp, indent + 2, meta.get("exclude", ())))
         elif typing.get_origin(tp) in (tuple, list) and typing.get_args(tp) \
                 and dataclasses.is_dataclass(typing.get_args(tp)[0]):
             lines.append(f"{' ' * (indent + 2)}each entry:")
-            lines.append(describe(typing.get_args(tp)[0], indent + 4))
+            lines.append(describe(typing.get_args(tp)[0], indent + 4, meta.get("exclude", ())))
     return "\n".join(lines)

@@ -42,7 +42,7 @@ import numpy as np
 __all__ = [
     "STATUSES", "Run", "RunFolder", "atomic_write", "create_run", "device_info",
     "latest_checkpoint", "load_checkpoint", "load_run", "package_versions", "save_checkpoint",
-    "to_jsonable", "write_json",
+    "to_jsonable", "utc_now", "write_json",
 ]
 
 STATUSES = ("running", "complete", "failed", "interrupted")
@@ -109,7 +109,8 @@ def write_json(path: str | Path, data: Any) -> Path:
     return atomic_write(path, text.encode())
 
 
-def _now() -> str:
+def utc_now() -> str:
+    """The current UTC time as ISO 8601 to the second (the record's time stamps)."""
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
@@ -291,7 +292,7 @@ class RunFolder:
         if status == "running":
             fields["end_time"] = None
         else:
-            fields["end_time"] = _now()
+            fields["end_time"] = utc_now()
             start = self.record.get("start_unix")
             if start is not None:
                 fields["wall_s"] = time.time() - start
@@ -383,7 +384,7 @@ def create_run(out_dir: str | Path, name: str, *, config: Any = None, job: str |
     run.update_record(
         name=path.name, job=job, status="running", seed=seed,
         argv=list(sys.argv if argv is None else argv), cwd=os.getcwd(),
-        start_time=_now(), end_time=None, start_unix=time.time(), wall_s=None, compile_s=None, run_s=None,
+        start_time=utc_now(), end_time=None, start_unix=time.time(), wall_s=None, compile_s=None, run_s=None,
         timings={}, versions=package_versions(), device=device_info(), error=None, resumes=[])
     return run
 

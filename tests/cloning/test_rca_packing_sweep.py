@@ -1,4 +1,4 @@
-"""The (R, C, A) packing sweep job (experiments/rca_packing_sweep.py, §5.3 / fig 5.5) on a tiny library."""
+"""The (R, C, A) packing sweep job (granjax.jobs.rca_packing_sweep, §5.3 / fig 5.5) on a tiny library."""
 
 import json
 
@@ -8,10 +8,9 @@ import yaml
 
 from granjax.cloning import ShapeLibrary
 from granjax.io.config import ConfigError
-from granjax.io.jobs import run_config
-from granjax.shape import descriptors2d as d2
+from granjax.jobs import run_config
 
-from experiments.rca_packing_sweep import point_templates
+from granjax.jobs.rca_packing_sweep import point_templates
 
 
 def _ellipse(a, b, n=500):
@@ -43,7 +42,7 @@ def test_point_templates_have_the_thesis_area():
 
 def test_packing_sweep_job_packs_reached_points_and_skips_others(tmp_path):
     lib_path = _library(tmp_path / "lib.npz")
-    cfg = {"job": "experiments.rca_packing_sweep:RCA_PACKING_JOB", "library": str(lib_path),
+    cfg = {"job": "rca_packing_sweep", "library": str(lib_path),
            "shapes_per_packing": 2, "min_shapes": 1, "grains_per_shape": 3, "seeds": [0],
            "n_nodes": 32, "rve_diameter": 6.0,
            "setup": {"per_row": 4, "spacing": 3.5, "box_width": 16.0, "box_height": None, "speed": 5.0,
@@ -70,7 +69,7 @@ def test_packing_sweep_job_packs_reached_points_and_skips_others(tmp_path):
 
 def test_packing_sweep_needs_a_library(tmp_path):
     path = tmp_path / "p.yaml"
-    path.write_text(yaml.safe_dump({"job": "experiments.rca_packing_sweep:RCA_PACKING_JOB",
+    path.write_text(yaml.safe_dump({"job": "rca_packing_sweep",
                                     "library": str(tmp_path / "missing.npz")}))
     with pytest.raises(ConfigError, match="library"):
         run_config(path, out=tmp_path / "runs", progress=False)

@@ -1,4 +1,4 @@
-"""The (R, C, A) sweep job (experiments/rca_sweep.py, §5.1 / fig 5.3) on a tiny config."""
+"""The (R, C, A) sweep job (granjax.jobs.rca_sweep, §5.1 / fig 5.3) on a tiny config."""
 
 import json
 
@@ -8,13 +8,13 @@ import yaml
 
 from granjax.cloning import ShapeLibrary
 from granjax.io.config import ConfigError
-from granjax.io.jobs import run_config
+from granjax.jobs import run_config
 from granjax.shape import descriptors2d as d2
 
-from experiments.rca_sweep import RCASweepConfig, distances, grid_axis, sweep_targets
+from granjax.jobs.rca_sweep import RCASweepConfig, distances, grid_axis, sweep_targets
 
-TINY = {"job": "experiments.rca_sweep:RCA_SWEEP_JOB", "R": [0.6, 0.6, 0.1], "C": [0.95, 1.0, 0.05], "A": [0.6, 0.6, 0.1],
-        "realisations": 1, "seed": 3, "max_generations": 4, "population": 8, "batch_size": 1}
+TINY = {"job": "rca_sweep", "R": [0.6, 0.6, 0.1], "C": [0.95, 1.0, 0.05], "A": [0.6, 0.6, 0.1],
+        "realisations": 1, "seed": 3, "ga": {"max_generations": 4, "population": 8}, "batch_size": 1}
 
 
 def _write(tmp_path, **over):

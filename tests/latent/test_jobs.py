@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from granjax.io.jobs import run_config
+from granjax.jobs import run_config
 from granjax.latent import restore
 
 
@@ -17,7 +17,8 @@ job: vae_train
 seed: 0
 data: {{n_fourier: 40, n_ga: 0, holdout: 0.2, cache_dir: "{tmp_path / 'cache'}"}}
 model: {{widths: [2, 4, 4, 8, 8], hidden: 8, latent_dim: 4}}
-optim: {{epochs: 2, batch_size: 16, learning_rate: 0.01, checkpoint_every: 1}}
+optim: {{epochs: 2, batch_size: 16, learning_rate: 0.01}}
+checkpoint_every: 1
 n_rca: 4
 physicality_directions: 2
 physicality_radii: [0.0, 8.0]

@@ -1,135 +1,34 @@
-"""Jobs: the registry that maps a config's ``job:`` key to a function, and the runner (SPEC X1–X3).
-
-A job is ``job(config, run_folder, progress) -> dict | None``: ``config`` is the
-validated frozen dataclass of its schema, ``run_folder`` a `RunFolder` to write
-arrays / plots / checkpoints into, ``progress(done, total, message)`` reports
-progress; a returned dict is merged into results.json. Register one with::
-
-    @register_job("mine", schema=MyConfig)
-    def mine(config, run, progress): ...
-
-or, without importing it up front, add ``"name": "module:attribute"`` to
-``BUILTIN_JOBS`` (the attribute is a `JobSpec` or a function decorated with
-`register_job`). A config may also name a job by ``job: package.module:function``.
+"""The job runner: run folders, records, status and signals around a job (SPEC X1–X3).
 
 `run_config` is the library form of ``granjax run``: it validates the config
 before anything is written, creates the run folder, records versions / device /
 times / status, and marks the record ``interrupted`` on Ctrl-C or SIGTERM and
 ``failed`` on an exception (re-raised). ``resume=`` re-enters an existing run
 folder with its own config; jobs find their last checkpoint with
-``run_folder.load_checkpoint(template)`` (X3).
+``run_folder.load_checkpoint(template)`` (X3). `Progress` is the progress line
+a job reports to.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import importlib
 import os
 import signal
 import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, TextIO
+from typing import Any, Iterable, TextIO
 
 from granjax.io.config import ConfigError, apply_overrides, from_dict, read_yaml
-from granjax.io.results import RunFolder, _now, create_run, to_jsonable
+from granjax.io.results import RunFolder, create_run, to_jsonable, utc_now
+from granjax.jobs.registry import JobSpec, folder_base, get_job, job_names
 
-__all__ = [
-    "BUILTIN_JOBS", "JobSpec", "Progress", "default_config_path", "get_job", "list_jobs",
-    "register_job", "run_config",
-]
-
-#: Jobs known without importing their modules: name → "module:attribute".
-BUILTIN_JOBS: dict[str, str] = {
-    "shapes": "granjax.io.shapes_job:SHAPES_JOB",
-    "packing": "granjax.packing.job:PACKING_JOB",
-    "vae_train": "granjax.latent.jobs:VAE_TRAIN_JOB",
-    "vae_latent_dim": "granjax.latent.jobs:VAE_LATENT_DIM_JOB",
-}
+__all__ = ["QUICKSTART_ENV", "Progress", "default_config_path", "resolve_config", "run_config"]
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"
-
-
-@dataclass(frozen=True)
-class JobSpec:
-    """A registered job: its function, its config schema and an optional pre-run check."""
-
-    name: str
-    func: Callable[[Any, RunFolder, "Progress"], Mapping[str, Any] | None]
-    schema: type
-    doc: str = ""
-    check: Callable[[Any, str], None] | None = None
-    """check(config, source) raises ConfigError for problems the schema cannot express."""
-
-
-_REGISTRY: dict[str, JobSpec] = {}
-
-
-def register_job(name: str, *, schema: type, check: Callable[[Any, str], None] | None = None,
-                 doc: str | None = None):
-    """Decorator registering ``func`` as job ``name`` with config dataclass ``schema``."""
-    def deco(func):
-        lines = (func.__doc__ or "").strip().splitlines()
-        spec = JobSpec(name=name, func=func, schema=schema,
-                       doc=doc if doc is not None else (lines[0] if lines else ""), check=check)
-        _REGISTRY[name] = spec
-        func.job_spec = spec
-        return func
-    return deco
-
-
-def _import(module: str):
-    """Import a job module; ``experiments.*`` modules are found in the current
-    directory or in the checkout granjax was installed from (editable install),
-    since the experiments folder is not part of the installed package."""
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as err:
-        if not module.startswith("experiments") or err.name not in (module, "experiments"):
-            raise
-        for root in (Path.cwd(), Path(__file__).resolve().parents[2]):
-            if (root / "experiments").is_dir() and str(root) not in sys.path:
-                sys.path.insert(0, str(root))
-        return importlib.import_module(module)
-
-
-def _resolve(target: str) -> JobSpec:
-    module, _, attr = target.partition(":")
-    obj = getattr(_import(module), attr)
-    spec = obj if isinstance(obj, JobSpec) else getattr(obj, "job_spec", None)
-    if not isinstance(spec, JobSpec):
-        raise TypeError(f"{target} is neither a JobSpec nor a function decorated with register_job")
-    return spec
-
-
-def _folder_base(spec: JobSpec) -> str:
-    """Run-folder prefix of a job: its name, or for ``package.module:attr`` the module's name."""
-    name = spec.name.split(":")[0].rsplit(".", 1)[-1] if ":" in spec.name else spec.name
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
-
-
-def get_job(name: str) -> JobSpec:
-    """The job called ``name`` (registered, built in, or ``module:function``)."""
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    if name in BUILTIN_JOBS:
-        spec = _resolve(BUILTIN_JOBS[name])
-        _REGISTRY.setdefault(name, spec)
-        return spec
-    if ":" in name:
-        return _resolve(name)
-    raise ConfigError(f"unknown job {name!r}", key="job", allowed=", ".join(sorted({*BUILTIN_JOBS, *_REGISTRY})))
-
-
-def list_jobs() -> list[JobSpec]:
-    """All registered and built-in jobs, sorted by name (built-in modules are imported)."""
-    for name in BUILTIN_JOBS:
-        get_job(name)
-    return [_REGISTRY[k] for k in sorted(_REGISTRY)]
 
 
 # --------------------------------------------------------------------------- progress
@@ -223,12 +122,17 @@ def default_config_path() -> Path:
     raise ConfigError("no default config found; pass a config file (tried: " + ", ".join(tried) + ")")
 
 
-def _resolve_config(path: Path, overrides: Iterable[str]):
+def resolve_config(path: str | Path, overrides: Iterable[str] = ()) -> tuple[str, JobSpec, Any]:
+    """Read, override and validate a config (and run its job's check) without running it.
+
+    Returns (job name, `JobSpec`, validated config). Raises ConfigError.
+    """
+    path = Path(path)
     raw = read_yaml(path)
     raw, sources = apply_overrides(raw, overrides)
     if "job" not in raw:
         raise ConfigError("missing key: every config names its job", key="job", source=str(path),
-                          allowed=", ".join(sorted({*BUILTIN_JOBS, *_REGISTRY})))
+                          allowed=", ".join(job_names()))
     name = raw.pop("job")
     src = sources.get(("job",), str(path))
     if not isinstance(name, str):
@@ -236,7 +140,7 @@ def _resolve_config(path: Path, overrides: Iterable[str]):
     try:
         spec = get_job(name)
     except ConfigError as err:
-        raise ConfigError(f"unknown job {name!r}", key="job", source=src, allowed=err.allowed) from None
+        raise ConfigError(err.message, key="job", source=src, allowed=err.allowed) from None
     cfg = from_dict(spec.schema, raw, source=str(path), sources=sources)
     if spec.check is not None:
         spec.check(cfg, str(path))
@@ -287,16 +191,16 @@ def run_config(config: str | Path | None = None, *, out: str | Path = "runs",
         if not (run.path / "record.json").is_file():
             raise ConfigError("not a run folder (no record.json)", source=str(run.path))
         path = run.path / "config.yaml"
-        job, spec, cfg = _resolve_config(path, overrides)
+        job, spec, cfg = resolve_config(path, overrides)
         if overrides:
             run.write_config(cfg, job=job)
-        run.update_record(resumes=[*run.record.get("resumes", []), _now()])
+        run.update_record(resumes=[*run.record.get("resumes", []), utc_now()])
         run.set_status("running")
     else:
         path = Path(config) if config is not None else default_config_path()
-        job, spec, cfg = _resolve_config(path, overrides)
+        job, spec, cfg = resolve_config(path, overrides)
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-        run = create_run(out, name or f"{_folder_base(spec)}-{stamp}", config=cfg,
+        run = create_run(out, name or f"{folder_base(spec)}-{stamp}", config=cfg,
                          job=job, seed=getattr(cfg, "seed", None), argv=argv)
         run.update_record(config_file=str(path), overrides=overrides)
     prog = progress if isinstance(progress, Progress) else Progress(job, enabled=bool(progress))

@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from granjax.io.config import ConfigError, param, validate_value
-from granjax.io.jobs import JobSpec
+from granjax.jobs.registry import JobSpec
 
-__all__ = ["CANONICAL_SHAPES", "SHAPES_JOB", "ShapeSpec", "ShapesConfig", "available_shapes", "shapes_job"]
+__all__ = ["CANONICAL_SHAPES", "SHAPES_JOB", "ShapeSpec", "ShapesConfig", "available_shapes", "build_shape",
+           "shapes_job"]
 
 #: Constructor names of SPEC G6, looked up in `granjax.shape` then `granjax.shape.library`.
 CANONICAL_SHAPES = ("disk", "ellipse", "rounded_polygon", "capsule", "superellipse", "three_disk_clump",
@@ -89,46 +90,51 @@ def _descriptor_function():
     return None
 
 
-def _kwargs(cfg: ShapesConfig, i: int, fn, source: str) -> dict[str, Any]:
-    """Constructor keyword arguments of shape i, typed by the constructor's annotations."""
-    s = cfg.shapes[i]
+def _kwargs(spec, density: float, fn, key: str, source: str) -> dict[str, Any]:
+    """Constructor keyword arguments of a shape, typed by the constructor's annotations."""
     sig = inspect.signature(fn, eval_str=True)
     try:
-        sig.bind(**s.params)
+        sig.bind(**spec.params)
     except TypeError as err:
-        raise ConfigError(f"params do not fit {s.kind}{inspect.signature(fn)}: {err}",
-                          key=f"shapes[{i}].params", source=source) from None
+        raise ConfigError(f"params do not fit {spec.kind}{inspect.signature(fn)}: {err}",
+                          key=f"{key}.params", source=source) from None
     kwargs = {}
-    for k, v in s.params.items():
+    for k, v in spec.params.items():
         ann = sig.parameters[k].annotation
         try:
             kwargs[k] = v if ann is inspect.Parameter.empty else validate_value(
-                ann, v, key=f"shapes[{i}].params.{k}", source=source)
+                ann, v, key=f"{key}.params.{k}", source=source)
         except TypeError:  # an annotation the config types do not cover: pass the value as given
             kwargs[k] = v
     if "density" not in kwargs and "density" in sig.parameters:
-        kwargs["density"] = cfg.density
+        kwargs["density"] = density
     return kwargs
 
 
-def _build_one(cfg: ShapesConfig, i: int, source: str):
-    s = cfg.shapes[i]
+def build_shape(spec, density: float, *, key: str = "shape", source: str = ""):
+    """The `GrainTemplates` of one shape entry (``spec.kind``, ``spec.params``) of a config.
+
+    ``density`` applies unless the params set one; ``key`` (e.g. ``shapes[2]``) and
+    ``source`` (the config file) name the entry in the ConfigError raised when the
+    kind is not available, the params do not fit the constructor, or it rejects
+    them. Built templates are cached (a job's `check` and the job build once).
+    """
     ctors = available_shapes()
-    if s.kind not in ctors:
-        raise ConfigError(f"shape kind {s.kind!r} is not available in this granjax",
-                          key=f"shapes[{i}].kind", source=source, allowed=", ".join(ctors))
-    fn = ctors[s.kind]
-    kwargs = _kwargs(cfg, i, fn, source)
-    key = (s.kind, repr(sorted(kwargs.items())))
-    if key not in _BUILT:
+    if spec.kind not in ctors:
+        raise ConfigError(f"shape kind {spec.kind!r} is not available in this granjax",
+                          key=f"{key}.kind", source=source, allowed=", ".join(ctors))
+    fn = ctors[spec.kind]
+    kwargs = _kwargs(spec, density, fn, key, source)
+    cache_key = (spec.kind, repr(sorted(kwargs.items())))
+    if cache_key not in _BUILT:
         try:
-            _BUILT[key] = fn(**kwargs)
+            _BUILT[cache_key] = fn(**kwargs)
         except ValueError as err:
-            raise ConfigError(f"{s.kind} rejected its params: {err}", key=f"shapes[{i}].params",
+            raise ConfigError(f"{spec.kind} rejected its params: {err}", key=f"{key}.params",
                               source=source) from None
         while len(_BUILT) > 64:
             _BUILT.pop(next(iter(_BUILT)))
-    return _BUILT[key]
+    return _BUILT[cache_key]
 
 
 # Templates built by `check` are reused by the job (built once per run, not twice).
@@ -138,14 +144,14 @@ _BUILT: dict[tuple, Any] = {}
 def check(cfg: ShapesConfig, source: str) -> None:
     """Before any file is written: every kind exists here, its params fit the
     constructor's signature and types, and the constructor accepts them."""
-    for i in range(len(cfg.shapes)):
-        _build_one(cfg, i, source)
+    for i, spec in enumerate(cfg.shapes):
+        build_shape(spec, cfg.density, key=f"shapes[{i}]", source=source)
 
 
 def _build(cfg: ShapesConfig, progress):
     built = []
     for i, s in enumerate(cfg.shapes):
-        built.append((s.name or s.kind, s, _build_one(cfg, i, "")))
+        built.append((s.name or s.kind, s, build_shape(s, cfg.density, key=f"shapes[{i}]")))
         progress(i + 1, len(cfg.shapes), f"built {s.name or s.kind}")
     return built
 
@@ -215,6 +221,5 @@ def shapes_job(cfg: ShapesConfig, run, progress) -> dict[str, Any]:
     return results
 
 
-SHAPES_JOB = JobSpec(name="shapes", func=shapes_job, schema=ShapesConfig,
-                     doc="build canonical grain shapes, picture them, tabulate area / mass / R, C, A",
-                     check=check)
+SHAPES_JOB = JobSpec(name="shapes", func=shapes_job, schema=ShapesConfig, check=check)
+"""The ``shapes`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""

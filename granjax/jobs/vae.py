@@ -22,10 +22,12 @@ from typing import Any
 import numpy as np
 
 from granjax.io.config import param
-from granjax.io.jobs import JobSpec
+from granjax.jobs.registry import JobSpec
+from granjax.latent.train import TrainConfig
+from granjax.latent.vae import CPU_CONFIG, VAEConfig
 
-__all__ = ["DataConfig", "ModelConfig", "OptimConfig", "VAE_LATENT_DIM_JOB", "VAE_TRAIN_JOB",
-           "VaeLatentDimConfig", "VaeTrainConfig"]
+__all__ = ["DataConfig", "VAE_LATENT_DIM_JOB", "VAE_TRAIN_JOB", "VaeLatentDimConfig", "VaeTrainConfig",
+           "grid_figure", "vae_latent_dim_job", "vae_train_job"]
 
 
 @dataclass(frozen=True)
@@ -43,33 +45,16 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
-    """VAE sizes (Tables 5.2 / 5.3; thesis: widths 64…1024, hidden 2048, d = 20)."""
-
-    widths: tuple[int, ...] = param((8, 16, 32, 64, 128), ge=1, help="5 encoder conv widths")
-    hidden: int = param(256, ge=1, help="encoder linear layer width")
-    latent_dim: int = param(20, ge=1, help="latent size d")
-
-
-@dataclass(frozen=True)
-class OptimConfig:
-    """Adam on eq 5.5."""
-
-    epochs: int = param(20, ge=1)
-    batch_size: int = param(64, ge=1)
-    learning_rate: float = param(1e-3, gt=0)
-    beta: float = param(1.0, ge=0, help="KL weight (1 = eq 5.5)")
-    checkpoint_every: int = param(5, ge=1, help="epochs between checkpoints")
-
-
-@dataclass(frozen=True)
 class VaeTrainConfig:
     """Config of the ``vae_train`` job."""
 
-    seed: int = param(0, ge=0)
+    seed: int = param(0, ge=0, help="seed of the data set, the split, the initial weights and training")
     data: DataConfig = param(default_factory=DataConfig)
-    model: ModelConfig = param(default_factory=ModelConfig)
-    optim: OptimConfig = param(default_factory=OptimConfig)
+    model: VAEConfig = param(default_factory=lambda: CPU_CONFIG,
+                             help="granjax.latent.VAEConfig (default: CPU_CONFIG, the thesis widths ÷ 8)")
+    optim: TrainConfig = param(default_factory=TrainConfig, exclude=("seed",),
+                               help="granjax.latent.TrainConfig (its seed: the top-level seed)")
+    checkpoint_every: int = param(5, ge=1, help="epochs between checkpoints")
     pixel_size: float = param(0.045, gt=0, unit="m", help="pixel edge length of decoded grains (thesis 0.045)")
     n_rca: int = param(64, ge=0, help="held-out grains whose (R, C, A) error is measured")
     physicality_directions: int = param(32, ge=1, help="random z_L directions for the physicality report")
@@ -81,10 +66,13 @@ class VaeTrainConfig:
 class VaeLatentDimConfig:
     """Config of the ``vae_latent_dim`` job."""
 
-    seed: int = param(0, ge=0)
+    seed: int = param(0, ge=0, help="seed of the data set, the split, the initial weights and training")
     data: DataConfig = param(default_factory=DataConfig)
-    model: ModelConfig = param(default_factory=ModelConfig)
-    optim: OptimConfig = param(default_factory=OptimConfig)
+    model: VAEConfig = param(default_factory=lambda: CPU_CONFIG,
+                             help="granjax.latent.VAEConfig (latent_dim: each of latent_dims in turn)")
+    optim: TrainConfig = param(default_factory=TrainConfig, exclude=("seed",),
+                               help="granjax.latent.TrainConfig (its seed: the top-level seed)")
+    checkpoint_every: int = param(5, ge=1, help="epochs between checkpoints")
     latent_dims: tuple[int, ...] = param((2, 4, 8, 20), ge=1, help="d values to train")
     n_rca: int = param(48, ge=0)
 
@@ -100,17 +88,15 @@ def _dataset(cfg, progress):
     return ds, train_idx, test_idx
 
 
-def _fit(cfg, model_cfg, images, held_out, ckpt_dir, progress):
+def _fit(cfg, vcfg: VAEConfig, images, held_out, ckpt_dir, progress):
     from flax import nnx
 
-    from granjax.latent import LatentSpace, TrainConfig, VAE, VAEConfig, train
+    from granjax.latent import VAE, LatentSpace, train
 
-    vcfg = VAEConfig(widths=tuple(model_cfg.widths), hidden=model_cfg.hidden, latent_dim=model_cfg.latent_dim)
-    tcfg = TrainConfig(epochs=cfg.optim.epochs, batch_size=cfg.optim.batch_size,
-                       learning_rate=cfg.optim.learning_rate, beta=cfg.optim.beta, seed=cfg.seed)
+    tcfg = dataclasses.replace(cfg.optim, seed=cfg.seed)
     model = VAE(vcfg, rngs=nnx.Rngs(cfg.seed))
     res = train(model, images, config=tcfg, eval_images=held_out[:256], checkpoint_dir=ckpt_dir,
-                checkpoint_every=cfg.optim.checkpoint_every,
+                checkpoint_every=cfg.checkpoint_every,
                 pca_fn=lambda m: LatentSpace.fit_pca(m, images).pca(), progress=progress)
     return model, res, tcfg
 
@@ -244,7 +230,7 @@ def _dim_figure(rows):
     return fig
 
 
-VAE_TRAIN_JOB = JobSpec(name="vae_train", func=vae_train_job, schema=VaeTrainConfig,
-                        doc="train the grain VAE (Tables 5.2/5.3), evaluate it, map latent space S")
-VAE_LATENT_DIM_JOB = JobSpec(name="vae_latent_dim", func=vae_latent_dim_job, schema=VaeLatentDimConfig,
-                             doc="held-out reconstruction quality of the grain VAE vs latent size d")
+VAE_TRAIN_JOB = JobSpec(name="vae_train", func=vae_train_job, schema=VaeTrainConfig)
+"""The ``vae_train`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""
+VAE_LATENT_DIM_JOB = JobSpec(name="vae_latent_dim", func=vae_latent_dim_job, schema=VaeLatentDimConfig)
+"""The ``vae_latent_dim`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""

@@ -34,14 +34,16 @@ Writes into the run folder:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from granjax.cloning.ga2d import GAParams
 from granjax.io.config import ConfigError, param
-from granjax.io.jobs import JobSpec
+from granjax.jobs.registry import JobSpec
 
 __all__ = ["RCASweepConfig", "RCA_SWEEP_JOB", "grid_axis", "rca_sweep", "sweep_targets"]
 
@@ -58,11 +60,8 @@ class RCASweepConfig:
     batch_size: int = param(64, ge=1, help="GAs advanced in lockstep per process (one cost call per generation)")
     workers: int = param(1, ge=1, help="cloning processes (one JAX cost call uses ~one CPU core; "
                                        "set to the number of cores)")
-    max_generations: int = param(500, ge=1, help="GA generation limit (§5.1: 500)")
-    population: int = param(50, ge=2, help="GA population (§5.1: 50)")
-    tolerance: float = param(0.0005, gt=0, help="GA cost tolerance (§5.1: 0.0005)")
-    ga: dict[str, float] = param(default_factory=dict,
-                                 help="further granjax.cloning.GAParams overrides")
+    ga: GAParams = param(default_factory=GAParams,
+                         help="granjax.cloning.GAParams (defaults: the GA of §5.1)")
     figure_columns: int = param(0, ge=0, help="convexity panels per row in rca_grid.png (0: all in one row)")
     time_budget_s: float = param(0.0, ge=0, unit="s",
                                  help="stop cloning after this wall time per session (0: no limit); "
@@ -97,24 +96,13 @@ def sweep_targets(cfg: RCASweepConfig):
     return axes, targets, idx
 
 
-def _ga_params(cfg: RCASweepConfig) -> dict[str, Any]:
-    return {**dict(cfg.ga), "max_generations": cfg.max_generations, "population": cfg.population,
-            "tolerance": cfg.tolerance}
-
-
 def check(cfg: RCASweepConfig, source: str) -> None:
-    """Before any file is written: grid specs and GA parameters are valid."""
-    from granjax.cloning import GAParams
-
+    """Before any file is written: the grid specs are valid (GAParams checks itself on loading)."""
     for n in "RCA":
         try:
             grid_axis(getattr(cfg, n), n)
         except ValueError as err:
             raise ConfigError(str(err), key=n, source=source) from None
-    try:
-        GAParams(**_ga_params(cfg))
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"GA parameters rejected: {err}", key="ga", source=source) from None
 
 
 def distances(target: np.ndarray, achieved: np.ndarray) -> dict[str, dict[str, float]]:
@@ -208,7 +196,7 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
         state["ok"] += bool(res.success)
         progress(done, total, f"{state['ok']}/{state['n']} succeeded (this session)")
 
-    lib = clone_library([tuple(t) for t in targets], key=cfg.seed, path=path, ga_params=_ga_params(cfg),
+    lib = clone_library([tuple(t) for t in targets], key=cfg.seed, path=path, ga_params=dataclasses.asdict(cfg.ga),
                         batch_size=cfg.batch_size, progress=report, time_budget_s=cfg.time_budget_s,
                         workers=cfg.workers)
     run.add_timing("clone_s", time.perf_counter() - t0)
@@ -251,9 +239,9 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
                         "mean_successful": float(lib.generations[ok].mean()) if ok.any() else None},
         "wall_per_clone_s": {"median": float(np.median(wall)), "p90": float(np.percentile(wall, 90)),
                              "total": float(wall.sum())},
-        "ga_params": _ga_params(cfg),
+        "ga_params": dataclasses.asdict(cfg.ga),
     }
 
 
-RCA_SWEEP_JOB = JobSpec(name="rca_sweep", func=rca_sweep, schema=RCASweepConfig, check=check,
-                        doc="GA clones over the (R, C, A) grid of §5.1: library, success rates, fig 5.3")
+RCA_SWEEP_JOB = JobSpec(name="rca_sweep", func=rca_sweep, schema=RCASweepConfig, check=check)
+"""The ``rca_sweep`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""

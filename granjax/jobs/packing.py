@@ -23,7 +23,6 @@ continues from its last checkpoint to the same result as an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -31,15 +30,13 @@ from typing import Any
 import numpy as np
 
 from granjax.io.config import ConfigError, param
-from granjax.io.jobs import JobSpec
 from granjax.io.results import atomic_write
-from granjax.io.shapes_job import CANONICAL_SHAPES, ShapesConfig, ShapeSpec
-from granjax.io import shapes_job
+from granjax.jobs.registry import JobSpec
+from granjax.jobs.shapes import CANONICAL_SHAPES, build_shape
 from granjax.packing.pluviation import Pluviation, PluviationCheckpoint, pluviate
 
-__all__ = ["PACKING_JOB", "PackingConfig", "PackingShape", "SetupConfig", "packing_job"]
-
-_PLUV = {f.name: f.default for f in dataclasses.fields(Pluviation)}
+__all__ = ["PACKING_JOB", "MeasureConfig", "PackingConfig", "PackingShape", "build_templates",
+           "checkpoint_template", "load_seed_checkpoint", "packing_job", "save_seed_checkpoint", "setup_for"]
 
 
 @dataclass(frozen=True)
@@ -50,33 +47,6 @@ class PackingShape:
     params: dict[str, Any] = param(default_factory=dict, help="constructor keyword arguments (m)")
     count: int = param(90, ge=1, help="number of grains of this shape")
     name: str | None = param(None, help="label in plots and results")
-
-
-@dataclass(frozen=True)
-class SetupConfig:
-    """Pluviation parameters (granjax.packing.Pluviation; defaults: §5.2, Table 5.1)."""
-
-    spacing: float = param(_PLUV["spacing"], gt=0, unit="m", help="gas-state grid spacing")
-    per_row: int = param(_PLUV["per_row"], ge=1, help="grains per grid row")
-    speed: float = param(_PLUV["speed"], ge=0, unit="m/s", help="initial speed bound")
-    box_width: float = param(_PLUV["box_width"], gt=0, unit="m")
-    box_height: float | None = param(_PLUV["box_height"], gt=0, unit="m",
-                                     help="null: just above the gas state")
-    gravity: float = param(_PLUV["gravity"], ge=0, unit="m/s^2")
-    k_n: float = param(_PLUV["k_n"], gt=0, unit="N/m^2 (2D)", help="normal traction stiffness")
-    k_s: float | None = param(None, gt=0, help="tangential stiffness (default k_n)")
-    mu: float = param(_PLUV["mu"], ge=0, help="friction coefficient")
-    e_n: float = param(_PLUV["e_n"], gt=0, le=1, help="normal restitution")
-    e_t: float = param(_PLUV["e_t"], gt=0, le=1, help="shear restitution")
-    local_damping: float = param(_PLUV["local_damping"], ge=0, lt=1)
-    dt_fraction: float = param(_PLUV["dt_fraction"], gt=0, le=1, help="dt / critical dt")
-    max_steps: int = param(_PLUV["max_steps"], ge=1)
-    checkpoint_every: int = param(_PLUV["checkpoint_every"], ge=1, help="steps between checkpoints")
-    chunk: int = param(_PLUV["chunk"], ge=1, help="steps per compiled chunk")
-    skin: float | None = param(None, gt=0, unit="m",
-                               help="neighbour-list skin (default: 0.35 × mean bounding radius)")
-    ke_ratio: float = param(_PLUV["ke_ratio"], gt=0, help="rest kinetic-energy ratio")
-    unbalanced: float = param(_PLUV["unbalanced"], gt=0, help="rest unbalanced-force ratio")
 
 
 @dataclass(frozen=True)
@@ -92,7 +62,8 @@ class PackingConfig:
     shapes: tuple[PackingShape, ...] = param(
         default_factory=lambda: (PackingShape("disk", {"radius": 1.38}, 90),), help="grain shapes")
     density: float = param(2650.0, gt=0, unit="kg/m^2", help="density unless a shape sets one")
-    setup: SetupConfig = param(default_factory=SetupConfig)
+    setup: Pluviation = param(default_factory=Pluviation, exclude=("dim",),
+                              help="granjax.packing.Pluviation (dim: that of the shapes)")
     measure: MeasureConfig = param(default_factory=MeasureConfig)
     plots: bool = param(True, help="write the packing and force-chain pictures")
     vtk: bool = param(True, help="write VTK files of grains and contacts")
@@ -104,71 +75,65 @@ class PackingConfig:
             raise ValueError("seeds must list at least one seed")
 
 
-def _templates(cfg: PackingConfig, source: str):
+def build_templates(cfg: PackingConfig, source: str = ""):
+    """The stacked `GrainTemplates` of the config's shapes (ConfigError if they mix 2D and 3D)."""
     from granjax.shape import stack
 
-    as_shapes = ShapesConfig(shapes=tuple(ShapeSpec(s.kind, s.params, s.name) for s in cfg.shapes),
-                             density=cfg.density)
-    built = [shapes_job._build_one(as_shapes, i, source) for i in range(len(cfg.shapes))]
+    built = [build_shape(s, cfg.density, key=f"shapes[{i}]", source=source) for i, s in enumerate(cfg.shapes)]
     dims = {t.dim for t in built}
     if len(dims) != 1:
         raise ConfigError("shapes mix 2D and 3D grains", key="shapes", source=source)
     return stack(built)
 
 
-def _setup(cfg: PackingConfig, dim: int) -> Pluviation:
-    return Pluviation(dim=dim, **dataclasses.asdict(cfg.setup))
+def setup_for(cfg: PackingConfig, dim: int) -> Pluviation:
+    """The config's `Pluviation` with the dimension of its shapes."""
+    return dataclasses.replace(cfg.setup, dim=dim)
 
 
 def check(cfg: PackingConfig, source: str) -> None:
     """Before anything is written: shapes build, and the setup fits them."""
     from granjax.packing.pluviation import gas_state
 
-    tpl = _templates(cfg, source)
+    tpl = build_templates(cfg, source)
     try:
-        setup = _setup(cfg, tpl.dim)
+        setup = setup_for(cfg, tpl.dim)
         gas_state(tpl, [s.count for s in cfg.shapes], setup, seed=0)
     except ValueError as err:
         raise ConfigError(str(err), key="setup", source=source) from None
 
 
-def _save_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
+def save_seed_checkpoint(run, k: int, ck: PluviationCheckpoint) -> None:
+    """Write seed k's `PluviationCheckpoint` to ``checkpoints/seed<k>.npz`` (atomic)."""
     from flax import serialization
 
     flat = _flatten(serialization.to_state_dict(ck))
-    flat["__capacity"] = np.asarray(ck.capacity)
-    flat["__node_capacity"] = np.asarray(ck.node_capacity)
-    flat["__wall_capacity"] = np.asarray(ck.wall_capacity)
-    flat["__block_capacity"] = np.asarray(ck.block_capacity)
-    flat["__cover_capacity"] = np.asarray(ck.cover_capacity)
-    flat["__wall_node_capacity"] = np.asarray(ck.wall_node_capacity)
+    for name, size in ck.capacities.as_dict().items():  # static sizes: not in the state dict
+        flat[f"__capacity/{name}"] = np.asarray(-1 if size is None else size)
     atomic_write(run.checkpoint_dir / f"seed{k}.npz", lambda f: np.savez(f, **flat))
 
 
-def _load_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheckpoint | None:
+def load_seed_checkpoint(run, k: int, like: PluviationCheckpoint) -> PluviationCheckpoint | None:
+    """Seed k's checkpoint restored into the structure of ``like`` (None if there is none)."""
     import jax
     import jax.numpy as jnp
     from flax import serialization
+    from granjax import dem
 
     path = run.checkpoint_dir / f"seed{k}.npz"
     if not path.exists():
         return None
     with np.load(path) as z:
         flat = {key: z[key] for key in z.files}
-    cap, ncap = int(flat.pop("__capacity")), int(flat.pop("__node_capacity"))
-    wcap = int(flat.pop("__wall_capacity"))
-    bcap = int(flat.pop("__block_capacity", 0)) or like.contacts.block_capacity
-    ccap = int(flat.pop("__cover_capacity", 0)) or like.contacts.cover_capacity
-    wncap = int(flat.pop("__wall_node_capacity", 0)) or like.contacts.wall_node_capacity
+    sizes = {}
+    for name in dem.Capacities().as_dict():
+        v = int(flat.pop(f"__capacity/{name}", -1))
+        sizes[name] = None if v < 0 else v
+    caps = dem.Capacities(**sizes)
     restored = serialization.from_state_dict(like, _unflatten(flat))
     restored = jax.tree_util.tree_map(jnp.asarray, restored)
-    contacts = restored.contacts.replace(node_capacity=ncap, wall_capacity=wcap,
-                                         block_capacity=bcap, cover_capacity=ccap,
-                                         wall_node_capacity=wncap)
-    return restored.replace(contacts=contacts, capacity=cap, node_capacity=ncap,
-                            wall_capacity=wcap, block_capacity=bcap, cover_capacity=ccap,
-                            wall_node_capacity=wncap,
-                            steps=jnp.asarray(restored.steps))
+    return restored.replace(contacts=restored.contacts.replace(capacities=caps),
+                            capacities=caps, steps=jnp.asarray(restored.steps))
 
 
 def _flatten(d, prefix=""):
@@ -203,7 +168,7 @@ def _unflatten(flat):
     return out
 
 
-def _like(tpl, cfg, setup) -> PluviationCheckpoint:
+def checkpoint_template(tpl, cfg, setup) -> PluviationCheckpoint:
     """A checkpoint-shaped pytree to restore into (leaf shapes are replaced on load)."""
     import jax.numpy as jnp
     from granjax import dem
@@ -220,8 +185,8 @@ def _like(tpl, cfg, setup) -> PluviationCheckpoint:
 def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
     """Pluviate one packing per seed, measure φ and Z in the RVE, write pictures and arrays."""
     t_build = time.perf_counter()
-    tpl = _templates(cfg, "")
-    setup = _setup(cfg, tpl.dim)
+    tpl = build_templates(cfg)
+    setup = setup_for(cfg, tpl.dim)
     counts = [s.count for s in cfg.shapes]
     names = [s.name or s.kind for s in cfg.shapes]
     run.add_timing("build_s", time.perf_counter() - t_build)
@@ -238,8 +203,8 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
             continue  # finished before an interruption
         resume = None
         if run.checkpoint_dir.joinpath(f"seed{seed}.npz").exists():
-            like = like or _like(tpl, cfg, setup)
-            resume = _load_checkpoint(run, seed, like)
+            like = like or checkpoint_template(tpl, cfg, setup)
+            resume = load_seed_checkpoint(run, seed, like)
 
         def report(info, _k=k):
             unb = info.get("unbalanced")
@@ -248,7 +213,7 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
                      + ("" if unb is None else f", unbalanced {unb:.3g}"))
 
         pk = pluviate(tpl, counts, seed=seed, setup=setup, resume=resume,
-                      on_checkpoint=lambda ck, _s=seed: _save_checkpoint(run, _s, ck),
+                      on_checkpoint=lambda ck, _s=seed: save_seed_checkpoint(run, _s, ck),
                       progress=report)
         m = pk.measure(rve_diameter=cfg.measure.rve_diameter)
         row = {**m, "seed": seed, "steps": pk.steps, "reached_rest": pk.reached_rest,
@@ -342,5 +307,5 @@ def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
                        np.asarray(f.force)[touching], encoding="raw")
 
 
-PACKING_JOB = JobSpec(name="packing", func=packing_job, schema=PackingConfig, check=check,
-                      doc="pluviate grains into a box, run to rest, measure φ and Z (§5.2)")
+PACKING_JOB = JobSpec(name="packing", func=packing_job, schema=PackingConfig, check=check)
+"""The ``packing`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""

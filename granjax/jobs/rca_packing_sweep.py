@@ -1,6 +1,6 @@
 """The (R, C, A) → (φ, Z) packing sweep of §5.2–5.3 (SPEC P6, fig 5.5).
 
-Run after a cloning sweep (experiments/rca_sweep.py):
+Run after a cloning sweep (the ``rca_sweep`` job, `granjax.jobs.rca_sweep`):
 ``granjax run configs/rca_packing_sweep.yaml --set library=RUN/library.npz``
 (reduced, CPU) or ``configs/rca_packing_sweep_full.yaml`` (thesis size: 10
 shapes × 90 grains per packing, 5 seeds per (R, C, A) point).
@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from granjax.io.config import ConfigError, param
-from granjax.io.jobs import JobSpec
-from granjax.packing.job import SetupConfig
+from granjax.jobs.registry import JobSpec
+from granjax.packing.pluviation import Pluviation
 
 __all__ = ["RCAPackingConfig", "RCA_PACKING_JOB", "point_templates", "rca_packing_sweep"]
 
@@ -52,7 +52,8 @@ class RCAPackingConfig:
     points: tuple[tuple[float, float, float], ...] = param(
         default_factory=tuple, help="restrict to these (R, C, A) points (empty: all in the library)")
     max_points: int = param(0, ge=0, help="pack at most this many points (0: all)")
-    setup: SetupConfig = param(default_factory=SetupConfig)
+    setup: Pluviation = param(default_factory=Pluviation, exclude=("dim",),
+                              help="granjax.packing.Pluviation (2D)")
     rve_diameter: float = param(50.0, gt=0, unit="m", help="RVE circle diameter (§5.2)")
 
 
@@ -121,7 +122,7 @@ def plot_maps(path, axes, phi, z):
 def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     """Pack grains cloned at each (R, C, A) point; φ and Z maps (fig 5.5)."""
     from granjax.cloning import ShapeLibrary
-    from granjax.packing import Pluviation, pluviate
+    from granjax.packing import pluviate
 
     lib = ShapeLibrary.load(cfg.library)
     groups = _points(cfg, lib)
@@ -129,7 +130,7 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     n_too_few = len(groups) - len(usable)
     if cfg.max_points:
         usable = dict(list(usable.items())[:cfg.max_points])
-    setup = Pluviation(dim=2, **dataclasses.asdict(cfg.setup))
+    setup = dataclasses.replace(cfg.setup, dim=2)
     rows = list(run.results().get("rows", []))
     done = {(tuple(r["point"]), r["seed"]) for r in rows}
     total, k = len(usable) * len(cfg.seeds), 0
@@ -171,5 +172,6 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
             "n_points_skipped": n_too_few, "n_points_left_out": len(groups) - n_too_few - len(usable)}
 
 
-RCA_PACKING_JOB = JobSpec(name="experiments.rca_packing_sweep:RCA_PACKING_JOB", func=rca_packing_sweep, schema=RCAPackingConfig,
-                          check=check, doc="φ and Z of packings of cloned grains over (R, C, A) (§5.3, fig 5.5)")
+RCA_PACKING_JOB = JobSpec(name="rca_packing_sweep", func=rca_packing_sweep, schema=RCAPackingConfig,
+                          check=check)
+"""The ``rca_packing_sweep`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""

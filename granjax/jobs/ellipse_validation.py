@@ -17,27 +17,30 @@ from typing import Any
 
 import numpy as np
 
-from granjax.io.config import param
-from granjax.io.jobs import JobSpec
-from granjax.packing.job import SetupConfig
+from granjax.io.config import ConfigError, param
+from granjax.jobs.registry import JobSpec
+from granjax.packing.pluviation import Pluviation, pluviate
+
+__all__ = ["ELLIPSE_VALIDATION_JOB", "EllipseValidationConfig", "ellipse_validation"]
 
 
 @dataclass(frozen=True)
 class EllipseValidationConfig:
+    """Config of the ``ellipse_validation`` job (defaults: thesis §5.5)."""
+
     aspect_ratios: tuple[float, ...] = param((1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2), gt=0, le=1,
                                              help="ellipse aspect ratios b/a")
     area: float = param(6.0, gt=0, unit="m^2", help="grain area (Table 5.1)")
     n_grains: int = param(900, ge=2)
     n_nodes: int = param(64, ge=8, help="surface nodes per grain")
     seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0)
-    setup: SetupConfig = param(default_factory=lambda: SetupConfig(mu=0.0))
+    setup: Pluviation = param(default_factory=lambda: Pluviation(mu=0.0), exclude=("dim",),
+                              help="granjax.packing.Pluviation (2D; frictionless by default)")
     rve_diameter: float = param(50.0, gt=0, unit="m")
 
 
 def check(cfg: EllipseValidationConfig, source: str) -> None:
     """Before anything runs: the gas-state grid must fit the most elongated ellipse."""
-    from granjax.io.config import ConfigError
-
     A = min(cfg.aspect_ratios)
     diameter = 2 * float(np.sqrt(cfg.area / (np.pi * A)))
     if cfg.setup.spacing <= diameter:
@@ -47,13 +50,13 @@ def check(cfg: EllipseValidationConfig, source: str) -> None:
 
 
 def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str, Any]:
+    """Pack identical frictionless ellipses per aspect ratio and seed; φ(A) and Z(A) (fig 5.8)."""
     import granjax.shape as gs
-    from granjax.packing import Pluviation, pluviate
 
     if cfg.setup.mu != 0.0:
         progress(0, 1, f"note: mu = {cfg.setup.mu} (the thesis validation is frictionless)")
     rows = dict(run.results().get("rows", {}))
-    setup = Pluviation(dim=2, **dataclasses.asdict(cfg.setup))
+    setup = dataclasses.replace(cfg.setup, dim=2)
     total = len(cfg.aspect_ratios) * len(cfg.seeds)
     done = 0
     # Seeds outer: a whole φ(A) curve is done before the next seed starts, so an
@@ -108,6 +111,6 @@ def _plot(run, table) -> None:
     run.savefig(fig, "phi_z_vs_aspect_ratio")
 
 
-JOB = JobSpec(name="experiments.ellipse_validation:JOB", func=ellipse_validation,
-              schema=EllipseValidationConfig, check=check,
-              doc="φ and Z of frictionless ellipses vs aspect ratio (§5.5, fig 5.8)")
+ELLIPSE_VALIDATION_JOB = JobSpec(name="ellipse_validation", func=ellipse_validation,
+                                 schema=EllipseValidationConfig, check=check)
+"""The ``ellipse_validation`` job (its description: `granjax.jobs.registry.BUILTIN_JOBS`)."""
