@@ -1,11 +1,11 @@
 """A persistent cache of compiled XLA programs, on disk, for granjax's command line.
 
-On a CPU most of a short granjax run is compilation: a run chunk takes 8–15 s to compile,
-and a study of many runs with the same shapes (grain count, templates, buffer sizes)
-compiles the same programs again in every process. JAX can keep compiled programs on disk
-(its persistent compilation cache) and load them instead; the key is the program, its
-compile options, the devices and the JAX/jaxlib versions, so what a run computes does not
-depend on the cache.
+On a CPU most of a short granjax run is compilation (a run chunk takes seconds to compile:
+benchmarks/bench_compile.py), and a study of many runs with the same shapes (grain count,
+templates, buffer sizes) compiles the same programs again in every process. JAX can keep
+compiled programs on disk (its persistent compilation cache) and load them instead; the key
+is the program, its compile options, the devices and the JAX/jaxlib versions, so what a run
+computes does not depend on the cache.
 
 ``granjax run`` calls `enable_compile_cache` before anything compiles. The folder is
 ``$GRANJAX_COMPILE_CACHE`` if that is set (``0``, ``off``, ``false``, ``no`` or empty turn the

@@ -1,12 +1,11 @@
 """granjax's one default for XLA's CPU compiler: the classic fusion emitters.
 
-XLA's CPU backend emits each fusion through its MLIR "fusion emitters" by default since
-~2025. For granjax's programs the classic (elemental IR) emitters compile in about 0.7× the
-time, and the compiled steps run as fast or faster (docs/benchmarks.md, "Session 16": the
-3D run chunk 15.6 → 11.0 s, the 2D one 12.4 → 8.5 s, alternated in one command; step rates
-within the host's noise). Compile time is most of what a short run, a test or a notebook
-cell pays on a CPU, so `import granjax` adds ``--xla_cpu_use_fusion_emitters=false`` to
-``XLA_FLAGS`` when all of these hold:
+XLA's CPU backend emits each fusion through its MLIR "fusion emitters" by default. For
+granjax's programs the classic (elemental IR) emitters compile the run chunk in about 0.7×
+the time, and the compiled steps run as fast (benchmarks/bench_compile.py,
+benchmarks/bench_chunk.py; docs/benchmarks.md). Compile time is most of what a short run, a
+test or a notebook cell pays on a CPU, so `import granjax` adds
+``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` when all of these hold:
 
 * ``GRANJAX_XLA_CPU_DEFAULTS`` is not ``0`` / ``false`` / ``no`` / ``off`` (the opt-out);
 * ``XLA_FLAGS`` does not already name ``xla_cpu_use_fusion_emitters`` (the user's choice
@@ -39,7 +38,7 @@ XLA_CPU_DEFAULTS = "not applied"
 def _jaxlib_knows(name: bytes) -> bool:
     """Whether one of the installed jaxlib's shared libraries holds ``name`` (an XLA flag is
     registered under its name, so a jaxlib without the string does not know the flag).
-    Scans without importing jaxlib; 20–60 ms for jaxlib 0.10 (a 330 MiB library)."""
+    Scans the files without importing jaxlib (cheap next to any compile)."""
     spec = importlib.util.find_spec("jaxlib")
     if spec is None or spec.origin is None:
         return False

@@ -137,8 +137,8 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     each with its own pool of ``batch_size`` lockstep GAs, drawing targets
     from one shared queue: one JAX cost call uses about one core of a CPU,
     so on a machine with spare physical cores the library is built up to
-    ``workers`` times faster (on this project's 2-vCPU VM: 1.06×,
-    docs/benchmarks.md). Clone k is the same whichever process makes it (its own seed;
+    ``workers`` times faster (on 2 vCPUs hardly faster: benchmarks/bench_cloning.py
+    --library). Clone k is the same whichever process makes it (its own seed;
     the cost of an individual does not depend on its batch beyond ~1e-16),
     and saving, resuming and the time budget work as with one process.
     """

@@ -1,4 +1,4 @@
-"""A differentiable path from a decoded grain image to engine geometry: contour nodes, level set, mass (SPEC V4, D10).
+"""A differentiable path from a decoded grain image to engine geometry: contour nodes, level set, mass (V4, D10).
 
 The grain boundary is the marching-squares contour of the image at level ½.
 Its *topology* (which pixel edges it crosses, in which order) is found on the
@@ -10,8 +10,11 @@ topology does not change. Area, centroid, second moments, a level set and
 resampled nodes are then smooth functions of those vertices, so
 d(grain property)/dz exists and matches finite differences (tests).
 
-Coordinates follow SPEC G5 (`granjax.shape.images`): pixel (i, j) has its
+Coordinates follow G5 (`granjax.shape.images`): pixel (i, j) has its
 centre at x = (j + ½ − W/2)·px, y = (H/2 − i − ½)·px.
+
+Capability ids (G5, V4, D10) are the rows of docs/capabilities.md; §, eq and table numbers are
+the thesis's.
 """
 
 from __future__ import annotations
@@ -146,7 +149,7 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
     (proven below). The topology is taken from the image
     (host) unless given. Differentiable almost everywhere (the min in Φ and
     the arc-length resampling have kinks where the nearest segment or the
-    segment holding a node changes). SPEC G5, V4.
+    segment holding a node changes). Capabilities G5, V4.
     """
     from granjax.shape.templates import GrainTemplates
 

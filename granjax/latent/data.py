@@ -1,4 +1,4 @@
-"""Training data for the VAE: grain images from a shape library or from random smooth outlines (§5.1, SPEC V2, G5).
+"""Training data for the VAE: grain images from a shape library or from random smooth outlines (§5.1; V2, G5).
 
 The thesis trains on 10,000 GA clones spread uniformly over (R, C, A). GA
 clones cost seconds each on a CPU, so a dataset here is a mix of two sources,
@@ -6,7 +6,7 @@ always recorded in ``GrainImages.source``:
 
 * ``"ga"``: successful GA clones (`granjax.cloning`), either from a saved
   `ShapeLibrary` file (``library``: e.g. the ``library.npz`` of an (R, C, A)
-  sweep run, `experiments/rca_sweep.py`) or made here for ``n_ga`` targets
+  sweep run, the ``rca_sweep`` job) or made here for ``n_ga`` targets
   drawn uniformly from the thesis box R ∈ [0.2, 1], C ∈ [0.7, 1],
   A ∈ [0.2, 1] (`granjax.cloning.clone_library`: lockstep GAs, resumable);
 * ``"fourier"``: random smooth star-shaped outlines (`random_outlines`): a
@@ -14,11 +14,14 @@ always recorded in ``GrainImages.source``:
   amplitudes, stretched to a random aspect ratio, so that they cover round,
   elongated, angular-ish and concave grains.
 
-Images follow SPEC G5 (`granjax.shape.to_image`): 64×64, antialiased, grain
+Images follow G5 (`granjax.shape.to_image`): 64×64, antialiased, grain
 white on black, centroid centred, major principal axis horizontal, 62 px
 extent + 2 px padding. Augmentation is off by default (the images are
 already aligned); the only augmentation offered (`flip_augment`) mirrors
 about the principal axes, which keeps that alignment.
+
+Capability ids (G5, V2, C2) are the rows of docs/capabilities.md; §, eq and table numbers are
+the thesis's.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ __all__ = ["GrainImages", "RCA_BOX", "batches", "build_dataset", "from_outlines"
            "images_from_outlines", "random_outlines", "random_targets", "split"]
 
 RCA_BOX = ((0.2, 1.0), (0.7, 1.0), (0.2, 1.0))
-"""Thesis sweep ranges of (R, C, A) (§5.1, SPEC C2)."""
+"""Thesis sweep ranges of (R, C, A) (§5.1; capability C2)."""
 
 
 @dataclasses.dataclass
@@ -41,7 +44,7 @@ class GrainImages:
     """A set of grain images with where they came from."""
 
     images: np.ndarray
-    """[K, 64, 64] float32 in [0, 1], grain white (SPEC G5)."""
+    """[K, 64, 64] float32 in [0, 1], grain white (G5)."""
     outlines: np.ndarray
     """[K, n, 2] float64 source outlines (own length unit, any frame)."""
     source: np.ndarray
@@ -86,7 +89,7 @@ def _resample_batch(outlines: np.ndarray, n: int) -> np.ndarray:
 
 
 def random_targets(n: int, *, seed: int, box=RCA_BOX) -> np.ndarray:
-    """[n, 3] (R, C, A) targets uniform in ``box`` (SPEC C2's ranges by default)."""
+    """[n, 3] (R, C, A) targets uniform in ``box`` (the §5.1 sweep's ranges by default)."""
     if int(n) != n or n < 1:
         raise ValueError(f"n must be a positive integer, got {n}")
     rng = np.random.default_rng(seed)
@@ -131,15 +134,15 @@ def random_outlines(n: int, *, seed: int, n_points: int = 256, max_mode: int = 8
 
 def images_from_outlines(outlines, *, size: int = 64, pad: int = 2, exact: bool = False,
                          supersample: int = 4) -> np.ndarray:
-    """[K, size, size] float32 SPEC G5 images of [K, n, 2] outlines.
+    """[K, size, size] float32 G5 images of [K, n, 2] outlines.
 
     ``exact=True`` renders with `granjax.shape.to_image` (exact pixel
-    coverage by polygon clipping, ≈ 0.2 s of CPU per image). The default is
+    coverage by polygon clipping, slow per image). The default is
     the same frame and scale as `to_image` (centroid at the image centre,
     major principal axis horizontal, largest centroid-relative coordinate at
     (size − pad)/2 pixels) with the coverage of each pixel estimated from
-    ``supersample``² sub-pixel centres (matplotlib's point-in-polygon, ≈ 5 ms
-    per image): edge pixels differ from the exact coverage by at most about
+    ``supersample``² sub-pixel centres (matplotlib's point-in-polygon, much
+    faster): edge pixels differ from the exact coverage by at most about
     1/supersample (tests compare both).
     """
     from matplotlib.path import Path as MplPath
@@ -179,7 +182,7 @@ def _measure_rca(outlines: np.ndarray) -> np.ndarray:
 
 
 def from_outlines(outlines, source: str, *, measure: bool = True, rca=None) -> GrainImages:
-    """A `GrainImages` set from [K, n, 2] outlines (images per SPEC G5; (R, C, A) measured unless given)."""
+    """A `GrainImages` set from [K, n, 2] outlines (images per G5; (R, C, A) measured unless given)."""
     outlines = np.asarray(outlines, dtype=np.float64)
     images = images_from_outlines(outlines)
     if rca is None:
@@ -199,7 +202,7 @@ def split(n: int, holdout: float, *, seed: int) -> tuple[np.ndarray, np.ndarray]
 
 
 def flip_augment(images: np.ndarray, *, seed: int) -> np.ndarray:
-    """Random mirror images about the horizontal and/or vertical axis (keeps SPEC G5 alignment)."""
+    """Random mirror images about the horizontal and/or vertical axis (keeps the G5 alignment)."""
     rng = np.random.default_rng(seed)
     out = np.array(images, copy=True)
     h = rng.random(len(out)) < 0.5

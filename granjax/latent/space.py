@@ -1,4 +1,4 @@
-"""The latent shape space: PCA-rotated, scaled latent vectors z_L, subspaces, grids, decoding to grains (§5.1, SPEC V3–V4).
+"""The latent shape space: PCA-rotated, scaled latent vectors z_L, subspaces, grids, decoding to grains (§5.1; V3–V4).
 
 z_L = diag(1/s) · W · (z − m): m the mean and W (rows = principal axes, by
 decreasing variance) the PCA of the encoder means μ of the training grains,
@@ -15,6 +15,9 @@ of diameter ``min_neck_px`` pixels does not split it into two or more parts
 each holding at least ``min_part_fraction`` of its area (a neck narrower
 than about ``min_neck_px`` pixels; the GA's bottleneck rule of eq 5.4 is on
 control points and has no image analogue, so this is a reading).
+
+Capability ids (V3, V4, G5) are the rows of docs/capabilities.md; §, eq and table numbers are
+the thesis's.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ def _disk(diameter: float) -> np.ndarray:
 
 def check_physical(image, *, threshold: float = 0.5, min_neck_px: float = 4.0, min_speck_px: int = 3,
                    min_part_fraction: float = 0.05) -> Physicality:
-    """Is a decoded grain image a physical grain (one component, no holes, no bottleneck)? (§5.1, SPEC V3)."""
+    """Is a decoded grain image a physical grain (one component, no holes, no bottleneck)? (§5.1; V3)."""
     img = np.asarray(image)
     if img.ndim != 2:
         raise ValueError(f"image must be [H, W], got shape {img.shape}")
@@ -178,7 +181,7 @@ class LatentSpace:
 
     def to_template(self, z_latent, *, pixel_size: float = 0.045, n_nodes: int | None = None,
                     density: float = 2650.0, strict: bool = True, **physical_kwargs):
-        """Decode one z_L [d] to a grain template (sub-pixel contour; SPEC G5, V4).
+        """Decode one z_L [d] to a grain template (sub-pixel contour; G5, V4).
 
         The image → grain step is `granjax.shape.from_image` with the given
         pixel edge length (0.045 m in the thesis's packings). With ``strict``

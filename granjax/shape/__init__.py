@@ -1,4 +1,8 @@
-"""Grain geometry: level-set templates, canonical shapes, images, meshes, descriptors."""
+"""Grain geometry: level-set templates, canonical shapes, images, meshes, descriptors.
+
+The capability ids in these modules (G1–G6, M1–M7) are the rows of docs/capabilities.md;
+§, eq and fig numbers are the thesis's.
+"""
 
 from granjax.shape.descriptors import (
     aspect_ratio,

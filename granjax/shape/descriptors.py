@@ -1,4 +1,4 @@
-"""Morphological descriptors of grains (SPEC M1–M7): the public entry point.
+"""Morphological descriptors of grains (capabilities M1–M7): the public entry point.
 
 2D descriptors of outlines, batched in JAX, live in `descriptors2d`; 3D
 descriptors of triangle meshes, in numpy/scipy, in `descriptors3d`. This module

@@ -1,4 +1,4 @@
-"""2D morphological descriptors of closed outlines, batched in JAX (SPEC M1–M3, §5.1).
+"""2D morphological descriptors of closed outlines, batched in JAX (capabilities M1–M3; §5.1).
 
 An outline is a closed polygon ``[n, 2]`` (first point not repeated, either
 orientation). Every public function accepts one outline ``[n, 2]`` or a batch of
@@ -6,13 +6,13 @@ outlines with equal point count ``[B, n, 2]`` and returns a scalar or ``[B]``; t
 kernels are written for one outline and batched with `jax.vmap`, so a whole GA
 population is evaluated in one jitted call (`descriptors_2d`).
 
-Descriptors (thesis eqs 5.1–5.3, with the SPEC readings):
+Descriptors (thesis eqs 5.1–5.3, with the readings of docs/capabilities.md):
 
 * roundness R (eq. 5.1): mean radius of curvature of the corners of the
   smoothed spline through the points, divided by the radius r_max of the
   largest inscribed circle. R = 1 for a disk, b/a for an ellipse.
-* convexity C (eq. 5.2, SPEC reading): polygon area / convex-hull area ≤ 1.
-* aspect ratio A (eq. 5.3, SPEC reading): sqrt(λ1/λ2) of the polygon's
+* convexity C (eq. 5.2, reading M2): polygon area / convex-hull area ≤ 1.
+* aspect ratio A (eq. 5.3, reading M3): sqrt(λ1/λ2) of the polygon's
   area second-moment tensor, λ1 ≤ λ2; exactly b/a for an ellipse, W/L for a
   rectangle.
 
@@ -29,9 +29,9 @@ How roundness is computed (details in `roundness`):
    filter H(q) = exp(−(q ℓ)² / 2), q the wavenumber in 1/length: "fit a
    spline, then smooth it" becomes a diagonal operation in Fourier space.
    ℓ = ``smoothing`` × r_eq with r_eq = sqrt(area / π), so R is scale
-   invariant. (The transfer function of the periodic smoothing spline,
-   1 / (1 + (qℓ)⁴), was tried first: its kernel has negative lobes, so at a
-   jump of curvature — a straight side meeting a round corner — the smoothed
+   invariant. (Not the transfer function of the periodic smoothing spline,
+   1 / (1 + (qℓ)⁴): its kernel has negative lobes, so at a jump of
+   curvature — a straight side meeting a round corner — the smoothed
    curvature overshoots by ≈ 3 % and the corner radius comes out 3 % small
    at every resolution. The Gaussian kernel is positive: no overshoot.)
 3. Signed curvature κ at each sample (κ > 0 convex); radius r = 1/κ.
@@ -200,7 +200,7 @@ def aspect_ratio(outline) -> jax.Array:
     ``outline``: [n, 2] or [B, n, 2]. Returns a scalar or [B] in (0, 1]; exactly
     b/a for an ellipse of semi-axes a ≥ b, W/L for a W × L rectangle, 1 for a
     disk or any shape with 3-fold or higher rotational symmetry.
-    Thesis eq. 5.3 with the SPEC M3 reading (the printed "PCA of the surface
+    Thesis eq. 5.3 with reading M3 of docs/capabilities.md (the printed "PCA of the surface
     points" gives 0.587 for a 1:2 ellipse; the area tensor gives exactly 0.5).
     """
     return _batched(_aspect_kernel)(outline)
@@ -286,7 +286,7 @@ def convexity(outline) -> jax.Array:
     """Convexity C = area / convex-hull area of a closed outline.
 
     ``outline``: [n, 2] or [B, n, 2]. Returns a scalar or [B] in (0, 1], 1 for
-    convex polygons. Thesis eq. 5.2 with the SPEC M2 reading (the printed
+    convex polygons. Thesis eq. 5.2 with reading M2 of docs/capabilities.md (the printed
     a_hull / a contradicts the stated range [0, 1]). Computed on the polygon
     itself (not on the spline that `roundness` measures): exact for polygons.
     """

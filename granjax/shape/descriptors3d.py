@@ -1,4 +1,4 @@
-"""3D morphological descriptors of closed triangle meshes (SPEC M4–M7, thesis §3.1).
+"""3D morphological descriptors of closed triangle meshes (capabilities M4–M7; §3.1).
 
 A mesh is ``(vertices [n, 3], faces [m, 3])``: a closed, consistently oriented
 (outward normals, counterclockwise seen from outside) triangle surface. Host
@@ -144,7 +144,7 @@ def elongation_flatness(vertices, faces):
     """Elongation R2/R1 and flatness R3/R2 from the principal extents (Zingg ratios).
 
     Returns (elongation, flatness), each in (0, 1]; both 1 for a sphere; an
-    ellipsoid a ≥ b ≥ c gives (b/a, c/b). SPEC M7.
+    ellipsoid a ≥ b ≥ c gives (b/a, c/b). Capability M7.
     """
     R, _ = principal_extents(vertices, faces)
     return float(R[1] / R[0]), float(R[2] / R[1])

@@ -1,4 +1,4 @@
-"""Grains ↔ images: the VAE's 64×64 grain pictures and labelled (segmented) scans (SPEC G3, G5).
+"""Grains ↔ images: the VAE's 64×64 grain pictures and labelled scans (capabilities G3, G5).
 
 Image convention (`to_image`, `from_image`): ``image[i, j]``, row i from the
 top, column j from the left; pixel (i, j) has its centre at
@@ -41,7 +41,7 @@ def _body_outline(template_or_outline):
 
 def to_image(template_or_outline, size: int = 64, pad: int = 2, *, pixel_size: float | None = None,
              antialias: bool = True, return_pixel_size: bool = False):
-    """Render a 2D grain as a [size, size] float32 image, grain white on black (SPEC G5; §5.1).
+    """Render a 2D grain as a [size, size] float32 image, grain white on black (G5; §5.1).
 
     The grain is put in its body frame (centroid at the image centre, major
     principal axis horizontal) and scaled so its largest coordinate extent from
@@ -124,7 +124,7 @@ def from_image(image, *, pixel_size: float = 1.0, threshold: float = 0.5,
                spacing: float | None = None, n_nodes: int | None = None,
                density: float = DEFAULT_DENSITY, keep_largest: bool = False,
                return_pose: bool = False):
-    """A 2D grain template from a grain image, by a sub-pixel contour (SPEC G5; §5.1).
+    """A 2D grain template from a grain image, by a sub-pixel contour (G5; §5.1).
 
     The boundary is the marching-squares contour (skimage `find_contours`) of
     the grey image at ``threshold``, which interpolates linearly between pixel
@@ -169,7 +169,7 @@ def from_image(image, *, pixel_size: float = 1.0, threshold: float = 0.5,
 # ----------------------------------------------------------------------------- labelled scans
 
 class ScanGrains(NamedTuple):
-    """Grains of a labelled scan (SPEC G3): one template per label with its pose in the scan."""
+    """Grains of a labelled scan (G3): one template per label with its pose in the scan."""
 
     ids: np.ndarray
     """[K] label values, ascending."""
@@ -184,7 +184,7 @@ class ScanGrains(NamedTuple):
 def from_labels(labels, *, pixel_size: float = 1.0, ids=None, min_pixels: int | None = None,
                 spacing: float | None = None, n_nodes: int | None = None,
                 density: float = DEFAULT_DENSITY) -> ScanGrains:
-    """Templates, positions and orientations of the grains of a labelled 2D/3D image (SPEC G3; §4.1).
+    """Templates, positions and orientations of the grains of a labelled 2D/3D image (G3; §4.1).
 
     Each label ≠ 0 is one grain. 2D: the marching-squares contour of the label
     mask at ½ (the boundary between grain and non-grain pixel centres) →

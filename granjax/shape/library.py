@@ -1,4 +1,4 @@
-"""Canonical grain shapes (SPEC G6) and plain outline generators.
+"""Canonical grain shapes (capabilities G6) and plain outline generators.
 
 2D: `disk`, `ellipse`, `rounded_polygon`, `capsule`, `superellipse`,
 `three_disk_clump`; 3D: `sphere`, `ellipsoid`, `rounded_box`, `superquadric`.

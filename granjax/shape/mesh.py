@@ -1,4 +1,4 @@
-"""3D grains from closed triangle meshes and implicit functions → `GrainTemplates` (SPEC G1).
+"""3D grains from closed triangle meshes and implicit functions → `GrainTemplates` (capabilities G1).
 
 A mesh is ``(vertices [n, 3], faces [m, 3])`` with faces wound counter-clockwise
 seen from outside (outward normals, positive signed volume). Everything the
@@ -286,7 +286,8 @@ class _MeshDistance:
         F, V = self.F, self.V
         cen = V[F].mean(axis=1)
         area = float(np.sum(face_areas(V, F)))
-        fcell = np.sqrt(8 * area / F.shape[0])  # ~8 faces per cluster (4, 8, 16 measured: 8 fastest)
+        # ~8 faces per cluster: the fastest of 4, 8 and 16 (benchmarks/bench_templates.py)
+        fcell = np.sqrt(8 * area / F.shape[0])
         flab = _cell_labels(np.floor((cen - cen.min(0)) / fcell).astype(np.int64))
         order = np.argsort(flab, kind="stable")
         size = np.bincount(flab)
@@ -521,7 +522,7 @@ def default_n_nodes(area, h):
 
 def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | None = None,
               density: float = DEFAULT_DENSITY, return_pose: bool = False):
-    """A 3D grain template (T = 1) from a closed triangle mesh (SPEC G1; §3.1, §4.1).
+    """A 3D grain template (T = 1) from a closed triangle mesh (G1; §3.1, §4.1).
 
     Args:
       vertices: [n, 3] positions (length unit of the grain, SI: m).

@@ -1,4 +1,4 @@
-"""Surface meshes from level sets at a chosen coarseness (SPEC G4; §3.1 "Data acquisition").
+"""Surface meshes from level sets at a chosen coarseness (capabilities G4; §3.1 "Data acquisition").
 
 `to_mesh` runs marching cubes (skimage, Lewiner) on a template's Φ. To hit a
 chosen number of surface elements — the thesis measures curvatures on meshes of

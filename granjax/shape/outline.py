@@ -1,4 +1,4 @@
-"""2D grains from closed outlines: exact polygon geometry → `GrainTemplates` (SPEC G1).
+"""2D grains from closed outlines: exact polygon geometry → `GrainTemplates` (capabilities G1).
 
 An outline is an ``[n, 2]`` array of points along a closed curve, taken as a
 polygon (or, with ``spline=True``, as the periodic cubic spline through them).
@@ -10,7 +10,7 @@ Everything the template stores is exact for that polygon:
 * Area, centroid and area second moments come from Green's theorem on the
   polygon (the shoelace formulas), so the polar inertia is exact.
 * Body frame: centroid at the origin, the major principal axis of the area
-  second-moment tensor ∫ x xᵀ dA along x (SPEC G1). Shapes with an isotropic
+  second-moment tensor ∫ x xᵀ dA along x (G1). Shapes with an isotropic
   tensor (disk, square, regular polygons) are only translated.
 * Nodes are spaced uniformly in arc length along the polygon, ordered
   counter-clockwise; each carries the boundary length it represents, so the
@@ -262,7 +262,7 @@ def template_2d(sdf_world, area, centroid, J, outline_world, *, r_in, spacing=No
 def from_outline(points, *, spacing: float | None = None, n_nodes: int | None = None,
                  density: float = DEFAULT_DENSITY, spline: bool = False,
                  return_pose: bool = False):
-    """A 2D grain template (T = 1) from a closed outline (SPEC G1; §5.1, fig 5.2).
+    """A 2D grain template (T = 1) from a closed outline (G1; §5.1, fig 5.2).
 
     Args:
       points: [n, 2] points along the closed outline, either orientation, in the

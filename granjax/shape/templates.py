@@ -1,7 +1,7 @@
 """`GrainTemplates`: the T distinct grain shapes of a simulation, stacked and padded.
 
 A template holds everything the engine needs about one shape in its body frame
-(centroid at the origin, principal axes along the coordinate axes; SPEC G1):
+(centroid at the origin, principal axes along the coordinate axes; capability G1):
 the signed-distance grid Φ, the surface nodes with quadrature weights, and the
 exact mass properties. Grains of a simulation index templates, so memory scales
 with the number of shapes, not of grains.
@@ -102,7 +102,7 @@ _FIELDS = (
 )
 _COVER = ("cover_center", "cover_radius", "reach")
 
-#: Nodes per block of the narrow phase's two-stage culling (`granjax.dem.contact`): consecutive
+#: Nodes per block of the narrow phase's two-stage culling (`granjax.dem.culling`): consecutive
 #: runs of this many nodes are tested as one bounding sphere first. 2D nodes are ordered along
 #: the outline (consecutive nodes are neighbours); `make_template` orders 3D nodes by recursive
 #: bisection so that each block is a compact patch of the surface.
@@ -441,7 +441,7 @@ def sphere(radius: float, *, n_nodes: int = 402, spacing: float | None = None,
     """A sphere of radius r: exact Φ = |x| − r, Fibonacci nodes of weight 4πr²/n.
 
     Mass ρ(4/3)πr³, principal inertia (2/5) m r² (closed forms). ``spacing``
-    defaults to r/10 (YADE's R1 resolution, ../shared/peers/yade).
+    defaults to r/10 (the resolution of YADE's settle-box grains, docs/benchmarks_yade.md).
     """
     if radius <= 0:
         raise ValueError(f"sphere radius must be > 0, got {radius}")

@@ -1,4 +1,4 @@
-"""Pictures of packings, force chains, φ/Z maps and grain shapes (SPEC X4).
+"""Pictures of packings, force chains, φ/Z maps and grain shapes (capability X4).
 
 Every function takes ``target``: a matplotlib Axes to draw into, a file path
 (a new figure is drawn with the Agg canvas and saved atomically as PNG), or
