@@ -45,77 +45,54 @@ from flax import struct
 
 from granjax import dem
 from granjax.dem.integrate import rotation_matrix
+from granjax.io.config import check_fields, param
 from granjax.packing import measure
 
 
 @dataclasses.dataclass(frozen=True)
 class Pluviation:
-    """Parameters of a pluviation run (SI units; defaults: §5.2, Table 5.1)."""
+    """Parameters of a pluviation run (SI units; defaults: §5.2, Table 5.1).
 
-    dim: int = 2
-    spacing: float = 6.0
-    """gas-state grid spacing, m."""
-    per_row: int = 15
-    """grains per grid row (3D: per row and per column of a layer)."""
-    speed: float = 20.0
-    """initial speeds uniform in [−speed, speed] m/s in a uniformly random direction."""
-    box_width: float = 108.0
-    """inner box width, m (3D: width and depth)."""
-    box_height: float | None = 402.0
-    """inner box height, m; None: just above the top row of the gas state."""
-    bottom_gap: float = 1.0
-    """clearance between the floor and the lowest row of grain centroids, in grid spacings."""
-    gravity: float = 9.81
-    """m/s², along −y (2D) / −z (3D)."""
-    k_n: float = 1e9
-    """normal traction stiffness, N/m² in 2D (per unit thickness), N/m³ in 3D."""
-    k_s: float | None = None
-    """tangential stiffness (default k_n, Table 5.1 k_s = k_n)."""
-    mu: float = 0.5
-    mu_wall: float | None = None
-    e_n: float = 0.4
-    e_t: float = 0.5
-    local_damping: float = 0.0
-    """Cundall non-viscous damping (0: the thesis uses restitution damping only)."""
-    global_damping: float = 0.0
-    dt: float | None = None
-    """time step, s (default ``dt_fraction`` × critical)."""
-    dt_fraction: float = 0.5
-    max_steps: int = 200_000
-    chunk: int = 500
-    """steps per compiled chunk (rest and rebuild checks between chunks)."""
-    skin: float | None = None
-    """neighbour-list skin, m (default: 0.35 × the mean bounding radius). The
-    list is rebuilt inside the compiled chunk (~5 % of a step's cost for 900
-    grains), so a thin skin that keeps the pair list short pays off: on the
-    Table 5.1 run a 0.5 m skin is ~13 % faster per step after impact than 1 m."""
-    checkpoint_every: int = 5_000
-    """steps per segment (a checkpoint after each)."""
-    ke_ratio: float = 1e-4
-    """rest: kinetic energy below ke_ratio · N · m̄ · g · R̄ (YADE peer criterion)."""
-    unbalanced: float = 0.01
-    """rest: unbalanced-force ratio below this (Tu & Andrade 2008)."""
+    Each field's range, unit and meaning are its `param` metadata: construction
+    checks them (`granjax.io.config.check_fields`), and the ``setup:`` section of
+    the packing jobs is this class (``granjax defaults packing`` lists them).
+    """
+
+    dim: int = param(2, choices=(2, 3), help="2 or 3 (the packing jobs take it from their shapes)")
+    spacing: float = param(6.0, gt=0, unit="m", help="gas-state grid spacing")
+    per_row: int = param(15, ge=1, help="grains per grid row (3D: per row and per column of a layer)")
+    speed: float = param(20.0, ge=0, unit="m/s",
+                         help="initial speeds uniform in [-speed, speed] in a uniformly random direction")
+    box_width: float = param(108.0, gt=0, unit="m", help="inner box width (3D: width and depth)")
+    box_height: float | None = param(402.0, gt=0, unit="m",
+                                     help="inner box height; null: just above the top row of the gas state")
+    bottom_gap: float = param(1.0, gt=0, help="clearance between the floor and the lowest row of grain "
+                                              "centroids, in grid spacings")
+    gravity: float = param(9.81, ge=0, unit="m/s^2", help="along -y (2D) / -z (3D)")
+    k_n: float = param(1e9, gt=0, unit="N/m^2 (2D), N/m^3 (3D)",
+                       help="normal traction stiffness (2D: per unit thickness)")
+    k_s: float | None = param(None, ge=0, help="tangential stiffness (null: k_n, as Table 5.1)")
+    mu: float = param(0.5, ge=0, help="friction coefficient")
+    mu_wall: float | None = param(None, ge=0, help="grain-wall friction coefficient (null: mu)")
+    e_n: float = param(0.4, gt=0, le=1, help="normal restitution")
+    e_t: float = param(0.5, gt=0, le=1, help="shear restitution")
+    local_damping: float = param(0.0, ge=0, lt=1, help="Cundall non-viscous damping (0: the thesis uses "
+                                                       "restitution damping only)")
+    global_damping: float = param(0.0, ge=0, unit="1/s", help="viscous damping of the grain velocities")
+    dt: float | None = param(None, gt=0, unit="s", help="time step (null: dt_fraction x the critical dt)")
+    dt_fraction: float = param(0.5, gt=0, le=1, help="dt / critical dt when dt is null")
+    max_steps: int = param(200_000, ge=1, help="step limit (the run stops earlier at rest)")
+    chunk: int = param(500, ge=1, help="steps per compiled chunk (rest and rebuild checks between chunks)")
+    skin: float | None = param(None, gt=0, unit="m",
+                               help="neighbour-list skin (null: 0.35 x the mean bounding radius; the list "
+                                    "is rebuilt inside the chunk, so a thin skin keeps the pair list short)")
+    checkpoint_every: int = param(5_000, ge=1, help="steps per segment (a checkpoint after each)")
+    ke_ratio: float = param(1e-4, gt=0, help="rest: kinetic energy below ke_ratio N m g R (mean mass and "
+                                             "bounding radius; the YADE peer criterion)")
+    unbalanced: float = param(0.01, gt=0, help="rest: unbalanced-force ratio below this (Tu & Andrade 2008)")
 
     def __post_init__(self):
-        rules = {
-            "dim": (self.dim in (2, 3), "2 or 3"),
-            "spacing": (self.spacing > 0, "> 0"),
-            "per_row": (self.per_row >= 1, ">= 1"),
-            "speed": (self.speed >= 0, ">= 0"),
-            "box_width": (self.box_width > 0, "> 0"),
-            "box_height": (self.box_height is None or self.box_height > 0, "> 0 or None"),
-            "bottom_gap": (self.bottom_gap > 0, "> 0"),
-            "gravity": (self.gravity >= 0, ">= 0"),
-            "dt_fraction": (0 < self.dt_fraction <= 1, "in (0, 1]"),
-            "max_steps": (self.max_steps >= 1, ">= 1"),
-            "chunk": (self.chunk >= 1, ">= 1"),
-            "checkpoint_every": (self.checkpoint_every >= 1, ">= 1"),
-            "ke_ratio": (self.ke_ratio > 0, "> 0"),
-            "unbalanced": (self.unbalanced > 0, "> 0"),
-        }
-        for name, (ok, allowed) in rules.items():
-            if not ok:
-                raise ValueError(f"Pluviation.{name} = {getattr(self, name)!r}: expected {allowed}")
+        check_fields(self)
         if self.per_row * self.spacing > self.box_width:
             raise ValueError(f"Pluviation: {self.per_row} grains per row at spacing {self.spacing} m "
                              f"need {self.per_row * self.spacing} m > box_width {self.box_width} m")
