@@ -16,7 +16,7 @@ import numpy as np
 from flax import nnx
 
 from granjax.latent import CPU_CONFIG, THESIS_CONFIG, VAE
-from granjax.latent.train import TrainConfig, _epoch_fn, _perm, make_optimizer
+from granjax.latent.train import TrainConfig, epoch_permutation as _perm, make_epoch_fn as _epoch_fn, make_optimizer
 from granjax.latent.vae import count_params
 
 

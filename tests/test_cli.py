@@ -206,7 +206,10 @@ def test_set_overrides_reach_the_job(tmp_path):
     (["--set", "shapes.0.params.radius=-1"], ["key 'shapes[0].params'", "disk rejected its params",
                                              "radius must be > 0"]),
     (["--set", "shapes.0.params.colour=1"], ["key 'shapes[0].params'", "do not fit disk", "colour"]),
-    (["--set", "job=nojob"], ["--set job=nojob", "unknown job 'nojob'", "shapes"]),
+    (["--set", "job=nojob"], ["--set job=nojob", "unknown job 'nojob'", "shapes", "rca_sweep"]),
+    (["--set", "job=no_such_module:job"], ["--set job=no_such_module:job", "cannot load job 'no_such_module:job'",
+                                           "No module named 'no_such_module'"]),
+    (["--set", "job=granjax.jobs.packing:check"], ["neither a JobSpec nor a function decorated"]),
     (["--set", "shaeps=1"], ["unknown key", "did you mean 'shapes'"]),
 ])
 def test_config_errors_exit_2_and_write_nothing(tmp_path, capsys, args, fragments):
@@ -222,8 +225,14 @@ def test_config_errors_exit_2_and_write_nothing(tmp_path, capsys, args, fragment
 
 
 def test_list_and_defaults(capsys, tmp_path):
+    from granjax.jobs import BUILTIN_JOBS, register_job
+
     assert main(["list"]) == 0
-    assert "shapes" in capsys.readouterr().out
+    listed = capsys.readouterr().out.splitlines()
+    for name, b in BUILTIN_JOBS.items():
+        assert any(line.split()[0] == name and line.endswith(b.doc) for line in listed), name
+    with pytest.raises(ValueError, match="built-in"):
+        register_job("packing", schema=dict)
     assert main(["defaults", "shapes"]) == 0
     text = capsys.readouterr().out
     p = tmp_path / "d.yaml"

@@ -27,65 +27,48 @@ import numpy as np
 from deap import base, creator, tools
 
 from granjax.cloning import cost as cost_mod
+from granjax.io.config import check_fields, param
 
 
 @dataclasses.dataclass(frozen=True)
 class GAParams:
-    """Constants of the 2D cloner; defaults are the thesis values (§5.1, eq 5.4)."""
+    """Constants of the 2D cloner; defaults are the thesis values (§5.1, eq 5.4).
 
-    n_points: int = 8
-    """control points of the initial ellipse."""
-    area: float = 300.0
-    """area of the initial ellipse, length² (the GA's length unit)."""
-    population: int = 50
-    p_mutate: float = 0.5
-    """probability that an individual is mutated in a generation."""
-    p_point: float = 0.5
-    """probability that each point of a mutated individual moves."""
-    sigma_r: float = 1.0
-    """std of the radial step Δr, length."""
-    sigma_theta: float = 0.05
-    """std of the polar step Δθ, rad."""
-    p_crossover: float = 0.2
-    """probability that a pair of individuals exchanges boundary points."""
-    p_swap: float = 0.5
-    """probability that each point is swapped in a crossover."""
-    corner_ratio_min: float = 0.08
-    """corners with r_i / r_max below this are penalised (eq 5.4)."""
-    penalty: float = 100.0
-    """cost added per sharp corner, for self-intersection and for a bottleneck."""
-    bottleneck_distance: float = 7.0
-    """opposite control points closer than this make a bottleneck, length."""
-    tolerance: float = 0.0005
-    """stop when the best cost falls below this."""
-    max_generations: int = 500
-    n_samples: int = 500
-    """points sampled on the spline for descriptors and predicates (§5.1)."""
-    geometry_stride: int = 4
-    """convexity and self-intersection use every k-th sample (see cloning.cost)."""
-    refine_points: int = 0
-    """two-stage refinement: after convergence with n_points, resample the best
-    outline to this many control points and run again (0 = off)."""
-    patience: int = 0
-    """stop a GA whose best cost has not decreased in this many generations
-    (0 = off, the thesis: every unconverged GA runs max_generations)."""
+    The ``ga:`` section of the ``rca_sweep`` job; lengths are in the GA's unit
+    (the initial ellipse has area ``area``).
+    """
+
+    n_points: int = param(8, ge=4, help="control points of the initial ellipse")
+    area: float = param(300.0, gt=0, help="area of the initial ellipse, length^2 (the GA's length unit)")
+    population: int = param(50, ge=2, help="individuals (an even number)")
+    p_mutate: float = param(0.5, ge=0, le=1, help="probability that an individual is mutated in a generation")
+    p_point: float = param(0.5, ge=0, le=1, help="probability that each point of a mutated individual moves")
+    sigma_r: float = param(1.0, ge=0, help="std of the radial step dr, length")
+    sigma_theta: float = param(0.05, ge=0, unit="rad", help="std of the polar step dtheta")
+    p_crossover: float = param(0.2, ge=0, le=1,
+                               help="probability that a pair of individuals exchanges boundary points")
+    p_swap: float = param(0.5, ge=0, le=1, help="probability that each point is swapped in a crossover")
+    corner_ratio_min: float = param(0.08, help="corners with r_i / r_max below this are penalised (eq 5.4)")
+    penalty: float = param(100.0, help="cost added per sharp corner, for self-intersection and for a bottleneck")
+    bottleneck_distance: float = param(7.0, help="opposite control points closer than this make a "
+                                                 "bottleneck, length")
+    tolerance: float = param(0.0005, gt=0, help="stop when the best cost falls below this")
+    max_generations: int = param(500, ge=1, help="generation limit")
+    n_samples: int = param(500, ge=50, help="points sampled on the spline for descriptors and predicates (§5.1)")
+    geometry_stride: int = param(4, ge=1, help="convexity and self-intersection use every k-th sample "
+                                               "(at most n_samples / 16; see cloning.cost)")
+    refine_points: int = param(0, ge=0, help="two-stage refinement: after convergence with n_points, resample "
+                                             "the best outline to this many control points and run again "
+                                             "(0 = off)")
+    patience: int = param(0, ge=0, help="stop a GA whose best cost has not decreased in this many "
+                                        "generations (0 = off, the thesis: every unconverged GA runs "
+                                        "max_generations)")
 
     def __post_init__(self):
+        check_fields(self)
         checks = {
-            "n_points": (self.n_points >= 4, ">= 4"),
-            "area": (self.area > 0, "> 0"),
-            "population": (self.population >= 2 and self.population % 2 == 0, "an even number >= 2"),
-            "p_mutate": (0 <= self.p_mutate <= 1, "in [0, 1]"),
-            "p_point": (0 <= self.p_point <= 1, "in [0, 1]"),
-            "p_crossover": (0 <= self.p_crossover <= 1, "in [0, 1]"),
-            "p_swap": (0 <= self.p_swap <= 1, "in [0, 1]"),
-            "sigma_r": (self.sigma_r >= 0, ">= 0"),
-            "sigma_theta": (self.sigma_theta >= 0, ">= 0"),
-            "tolerance": (self.tolerance > 0, "> 0"),
-            "max_generations": (self.max_generations >= 1, ">= 1"),
-            "n_samples": (self.n_samples >= 50, ">= 50"),
-            "geometry_stride": (1 <= self.geometry_stride <= self.n_samples // 16, "in [1, n_samples/16]"),
-            "patience": (self.patience >= 0, ">= 0 (0 = off)"),
+            "population": (self.population % 2 == 0, "an even number >= 2"),
+            "geometry_stride": (self.geometry_stride <= self.n_samples // 16, "in [1, n_samples/16]"),
             "refine_points": (self.refine_points == 0 or self.refine_points > self.n_points,
                               "0 or more than n_points"),
         }

@@ -31,33 +31,29 @@ import numpy as np
 import optax
 from flax import nnx
 
+from granjax.io.config import check_fields, param
 from granjax.latent.vae import VAE, VAEConfig, kl_divergence, loss_terms, reconstruction_nll
 
-__all__ = ["Checkpoint", "EvalResult", "TrainConfig", "TrainResult", "evaluate", "grain_errors",
-           "iou", "make_optimizer", "restore", "save", "train"]
+__all__ = ["Checkpoint", "EvalResult", "TrainConfig", "TrainResult", "epoch_permutation", "evaluate",
+           "grain_errors", "iou", "make_epoch_fn", "make_optimizer", "restore", "save", "train"]
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation settings (the thesis does not give them; these are ordinary VAE choices)."""
+    """Optimisation settings (the thesis does not give them; these are ordinary VAE choices).
 
-    epochs: int = 20
-    batch_size: int = 64
-    learning_rate: float = 1e-3
-    """Adam step size."""
-    beta: float = 1.0
-    """weight of the KL term (1 = eq 5.5)."""
-    seed: int = 0
-    clip_norm: float = 0.0
-    """global gradient-norm clip (0 = off)."""
+    The ``optim:`` section of the VAE jobs (whose top-level ``seed`` is this seed).
+    """
+
+    epochs: int = param(20, ge=0, help="epochs in all (a resumed run counts the epochs already done)")
+    batch_size: int = param(64, ge=1, help="images per Adam step")
+    learning_rate: float = param(1e-3, gt=0, help="Adam step size")
+    beta: float = param(1.0, ge=0, help="weight of the KL term (1 = eq 5.5)")
+    seed: int = param(0, ge=0, help="batch order and reparameterisation noise")
+    clip_norm: float = param(0.0, ge=0, help="global gradient-norm clip (0 = off)")
 
     def __post_init__(self):
-        checks = {"epochs": self.epochs >= 0, "batch_size": self.batch_size >= 1,
-                  "learning_rate": self.learning_rate > 0, "beta": self.beta >= 0,
-                  "seed": self.seed >= 0, "clip_norm": self.clip_norm >= 0}
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r} is out of range")
+        check_fields(self)
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -190,7 +186,13 @@ class TrainResult(NamedTuple):
     """compile_s (first epoch's compile), run_s (all epochs excluding compile), images_per_s."""
 
 
-def _epoch_fn(graphdef, tx, beta: float):
+def make_epoch_fn(graphdef, tx, beta: float):
+    """The jitted epoch ``(params, opt_state, images, perm, step0, base_key) -> (params, opt_state, mean terms)``.
+
+    One `lax.scan` over the batches ``perm`` [n_batches, batch_size] (`epoch_permutation`)
+    of Adam steps ``tx`` on eq 5.5 with KL weight ``beta``; global step s draws its
+    reparameterisation noise from ``fold_in(base_key, s)``.
+    """
     def epoch(params, opt_state, images, perm, step0, base_key):
         def one(carry, idx):
             p, o, s = carry
@@ -210,7 +212,8 @@ def _epoch_fn(graphdef, tx, beta: float):
     return jax.jit(epoch)
 
 
-def _perm(n: int, batch_size: int, seed: int, epoch: int) -> np.ndarray:
+def epoch_permutation(n: int, batch_size: int, seed: int, epoch: int) -> np.ndarray:
+    """Batch order of an epoch: [n // batch_size, batch_size] image indices, a function of (seed, epoch)."""
     nb = n // batch_size
     if nb == 0:
         raise ValueError(f"batch_size {batch_size} is larger than the training set ({n} images)")
@@ -256,12 +259,12 @@ def train(model: VAE, images, *, config: TrainConfig = TrainConfig(), eval_image
         params = nnx.state(ck.model, nnx.Param)
         opt_state = ck.opt_state if ck.opt_state is not None else opt_state
         start, step, history = ck.epoch, ck.step, list(ck.history)
-    epoch_fn = _epoch_fn(graphdef, tx, config.beta)
+    epoch_fn = make_epoch_fn(graphdef, tx, config.beta)
     base_key = jax.random.key(config.seed)
     n = images.shape[0]
     compile_s, run_s, n_img = 0.0, 0.0, 0
     for e in range(start, config.epochs):
-        perm = jnp.asarray(_perm(n, config.batch_size, config.seed, e))
+        perm = jnp.asarray(epoch_permutation(n, config.batch_size, config.seed, e))
         t0 = time.perf_counter()
         if e == start:
             lowered = epoch_fn.lower(params, opt_state, images, perm, jnp.int32(step), base_key)

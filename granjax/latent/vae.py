@@ -44,6 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from granjax.io.config import check_fields, param
+
 __all__ = ["VAE", "VAEConfig", "CPU_CONFIG", "THESIS_CONFIG", "abstract_vae", "count_params", "decode",
            "decode_logits", "encode", "layer_shapes",
            "kl_divergence", "loss_terms", "reconstruction_nll", "reparameterize", "vae_loss"]
@@ -53,22 +55,20 @@ IMAGE_SIZE = 64
 
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
-    """Sizes of the VAE (Tables 5.2 / 5.3)."""
+    """Sizes of the VAE (Tables 5.2 / 5.3); the ``model:`` section of the VAE jobs."""
 
-    widths: tuple[int, ...] = (64, 128, 256, 512, 1024)
-    """channels of the 5 encoder convolutions; the decoder mirrors widths[3::-1]."""
-    hidden: int = 2048
-    """width of the encoder's linear layer after the pool."""
-    latent_dim: int = 20
-    """d, the latent size."""
+    widths: tuple[int, ...] = param((64, 128, 256, 512, 1024), ge=1,
+                                    help="channels of the 5 encoder convolutions; the decoder mirrors widths[3::-1]")
+    hidden: int = param(2048, ge=1, help="width of the encoder's linear layer after the pool")
+    latent_dim: int = param(20, ge=1, help="d, the latent size")
 
     def __post_init__(self):
-        if len(self.widths) != 5 or not all(int(w) == w and w >= 1 for w in self.widths):
+        if len(self.widths) != 5 or not all(int(w) == w for w in self.widths):
             raise ValueError(f"VAEConfig.widths must be 5 positive integers (Table 5.2), got {self.widths}")
-        if int(self.hidden) != self.hidden or self.hidden < 1:
-            raise ValueError(f"VAEConfig.hidden must be a positive integer, got {self.hidden}")
-        if int(self.latent_dim) != self.latent_dim or self.latent_dim < 1:
-            raise ValueError(f"VAEConfig.latent_dim must be a positive integer, got {self.latent_dim}")
+        for name in ("hidden", "latent_dim"):
+            if int(getattr(self, name)) != getattr(self, name):
+                raise ValueError(f"VAEConfig.{name} must be an integer, got {getattr(self, name)!r}")
+        check_fields(self)
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
 
 
