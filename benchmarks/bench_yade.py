@@ -14,23 +14,27 @@ grain's nodes, here the lower id's, in the other's level set, its own normal:
 `granjax.dem.laws`), like for like.
 
 What is printed, per case: time per step (wall; granjax's dense cases: the median of
-``--repeat`` runs of the same steps from the same state, 3 by default), CPU time per step (all threads), steps/s,
-grain-steps/s, the ratio granjax/YADE, granjax compile time separately, pairs visited and
-contacts, node evaluations per second, and (settling) steps to rest, φ and Z.
+``--repeat`` runs of the same steps from the same state, 3 by default), CPU time per step
+(all threads), steps/s, grain-steps/s, the ratio granjax/YADE, granjax's compile time
+separately (the first chunk's time beyond the steady rate, plus the setup's first call
+beyond its second), pairs visited and contacts, node evaluations per second, and
+(settling) steps to rest, φ and Z.
 
-    python benchmarks/bench_yade.py --quick      # spheres N = 50, 250 steps, 3 granjax variants
-    python benchmarks/bench_yade.py              # N = 50, 100, 200 dense + N = 100 settling
-    python benchmarks/bench_yade.py --n 50 100 200 400 --cases point:float32 point:float64 \
+    python -m benchmarks.bench_yade --quick      # spheres N = 50, 250 steps, 3 granjax variants
+    python -m benchmarks.bench_yade              # N = 50, 100, 200 dense + N = 100 settling
+    python -m benchmarks.bench_yade --skip-yade --quick --cases point:float32   # granjax only
+    python -m benchmarks.bench_yade --n 50 100 200 400 --cases point:float32 point:float64 \
         node:float32 node:float64 --settle sphere ellipsoid     # everything (long)
 
 Default granjax variants (`--cases`): point law float32 at every N, point float64 and node
 float32 at N = 100 (each variant costs one compile per shape and N, the dominant cost).
 
-YADE runs as ``yade -jT -n -x settle_box.py`` on a copy of the peer script in
-.cache/yade_peer (git-ignored; the peer folder is read-only). granjax runs in one
-subprocess per dtype (float32 / float64 cannot be mixed in one JAX process), using both
-cores (XLA's default CPU thread pool). Results are appended as JSON lines to
-runs/bench_yade/results.jsonl.
+The peer folder is `benchmarks.yade_scenario.PEER` (``$GRANJAX_YADE_PEER``). YADE runs as
+``yade -jT -n -x settle_box.py`` on a copy of the peer script in .cache/yade_peer
+(git-ignored; the peer folder is read-only). granjax runs in one subprocess per dtype
+(float32 / float64 cannot be mixed in one JAX process), using every core XLA's CPU thread
+pool sees. Results are printed as ``RESULT_JSON`` lines and appended as JSON lines, with the
+machine report, to runs/bench_yade/results.jsonl (``--out``).
 """
 
 from __future__ import annotations
@@ -39,24 +43,20 @@ import argparse
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
 import threading
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
-PEER = os.environ.get("GRANJAX_YADE_PEER", os.path.join(os.path.dirname(ROOT), "shared", "peers",
-                                                          "yade"))
-if not os.path.isdir(PEER):
-    PEER = "/work/shared/peers/yade"
+from benchmarks import common
+from benchmarks import yade_scenario as ys
+from benchmarks.yade_scenario import CHUNK, PEER, ROOT, state_file
+
 CACHE = os.path.join(ROOT, ".cache", "yade_peer")
 RUNS = os.path.join(ROOT, "runs", "bench_yade")
 DEFAULT_CASES = ["point:float32", "point:float64:100", "node:float32:100"]
 QUICK_CASES = ["point:float32", "point:float64", "node:float32"]
-CHUNK = 250  # granjax steps per compiled chunk = YADE's rest-check interval (README §3.11)
 
 # Wrapper around the peer script: adds the process CPU time of the timed O.run() calls.
 _WRAPPER = r'''
@@ -69,18 +69,6 @@ _patched = _old in _src
 exec(_src.replace(_old, _new) if _patched else _src)
 print("CPU_JSON " + json.dumps({"timed_cpu_s": _CPU[0] if _patched else None}))
 '''
-
-
-def state_file(shape: str, n: int) -> str:
-    """Exported R1 rest state of (shape, N): ``*_N{n}_R1.npz``; N = 400 ``*_N400_R1_cont.npz``.
-
-    (The N = 400 settling needed a second segment, peer README §5.)
-    """
-    suffix = "_cont" if n == 400 else ""
-    p = os.path.join(PEER, "states", f"{shape}_N{n}_R1{suffix}.npz")
-    if not os.path.exists(p):
-        raise ValueError(f"no exported R1 state for shape={shape!r}, N={n}: {p} missing")
-    return p
 
 
 # ============================================================================ YADE side
@@ -121,8 +109,6 @@ def _gj_case(case: dict) -> dict:
     import numpy as np
     import jax
 
-    sys.path.insert(0, HERE)
-    import yade_scenario as ys
     from granjax import dem
 
     sc = ys.load(case["file"])
@@ -138,7 +124,8 @@ def _gj_case(case: dict) -> dict:
                mode=case["mode"], seed=case.get("seed"), nodes_per_grain=m_nodes, file=os.path.basename(case["file"]),
                k_n=float(pr.k_n), node_weight_sum=float(np.asarray(tm.node_weight).sum()),
                analytic_area=ys.analytic_area(sc))
-    run_kw = dict(until_rest=False, chunk=CHUNK, check_dt=False, verbose=True)
+    run_kw = dict(rest=None, chunk=CHUNK, verbose=True)
+    checks = dem.Checks(dt=False)
 
     def start_state(which):
         if which == "lattice":
@@ -154,22 +141,23 @@ def _gj_case(case: dict) -> dict:
         return z
 
     st0 = start_state("lattice" if case["mode"] == "settle" else "rest")
-    # Setup: broad phase (jax-md), buffer sizing and the initial force evaluation, which since
-    # session 12 is a dt = 0 step of the chunk program: the chunk compiles here. Its compile
-    # time is this call's time minus that of the same call again (warm: nothing compiles).
+    # Setup: broad phase (jax-md), buffer sizing and the initial force evaluation, a dt = 0
+    # step of the chunk program: the chunk compiles here. Its compile time is this call's
+    # time minus that of the same call again (warm: nothing compiles).
     t0 = time.perf_counter()
-    c0_state, c0, info0 = dem.run(st0, tm, pr, n_steps=0, **run_kw)
+    c0_state, c0, info0 = dem.run(st0, tm, pr, n_steps=0, checks=checks, **run_kw)
     jax.block_until_ready(c0_state.force)
     first_setup = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(dem.run(st0, tm, pr, n_steps=0, **run_kw)[0].force)
+    jax.block_until_ready(dem.run(st0, tm, pr, n_steps=0, checks=checks, **run_kw)[0].force)
     out["setup_s"] = time.perf_counter() - t0
     out["setup_compile_s"] = max(first_setup - out["setup_s"], 0.0)
     bp = info0.broad_phase
     out["initial"] = measure(c0_state, c0)
     # Warm-up: one chunk (compiles it), from the start state.
     t0, c_0 = time.perf_counter(), time.process_time()
-    st_w, c_w, info_w = dem.run(st0, tm, pr, broad_phase=bp, n_steps=CHUNK, **run_kw)
+    st_w, c_w, info_w = dem.run(st0, tm, pr, broad_phase=bp, n_steps=CHUNK, checks=checks,
+                                **run_kw)
     jax.block_until_ready(st_w.x)
     out["first_chunk_s"] = time.perf_counter() - t0
     if case["mode"] == "dense":
@@ -180,7 +168,8 @@ def _gj_case(case: dict) -> dict:
         samples = []
         for _ in range(case.get("repeat", 1)):
             t0, c_0 = time.perf_counter(), time.process_time()
-            st1, c1, info1 = dem.run(st0, tm, pr, broad_phase=bp, n_steps=s, **run_kw)
+            st1, c1, info1 = dem.run(st0, tm, pr, broad_phase=bp, n_steps=s, checks=checks,
+                                     **run_kw)
             jax.block_until_ready(st1.x)
             samples.append((time.perf_counter() - t0, time.process_time() - c_0))
         wall, cpu = sorted(samples)[(len(samples) - 1) // 2]
@@ -196,7 +185,7 @@ def _gj_case(case: dict) -> dict:
         reached = False
         while steps < case["max_steps"]:
             st, c, info = dem.run(st, tm, pr, contacts=c, broad_phase=bp, n_steps=CHUNK,
-                                  check_overlap=False, **run_kw)
+                                  checks=dem.Checks(dt=False, overlap=False), **run_kw)
             steps += info.steps
             rebuilds += info.rebuilds
             ke = ys.ke_ratio(sc, np.asarray(st.v), np.asarray(st.w))
@@ -216,36 +205,36 @@ def _gj_case(case: dict) -> dict:
     out["cpu_per_step_s"] = out["cpu_s"] / max(out["steps"], 1)
     out["steps_per_s"] = 1.0 / tps
     out["grain_steps_per_s"] = n / tps
-    # the first timed chunk's excess over the steady rate (≈ 0 since session 12) + the setup's
+    # the first timed chunk's excess over the steady rate + the setup's
     out["compile_s"] = max(out["first_chunk_s"] - CHUNK * tps, 0.0) + out["setup_compile_s"]
     out["final"] = measure(final_state, final_c)
     pf = ys.packing_fraction(sc, np.asarray(final_state.x), np.asarray(final_state.orientation))
     out["final"]["phi"] = pf["phi"]
     # Work per step: every pair slot tests the M nodes of both grains against the partner's
-    # bounding sphere and box (padded rows included); the compacted buffer of node_capacity
-    # nodes is interpolated (trilinear value + gradient), of which n_nodes_needed are real;
-    # the wall_capacity grain–wall pairs within reach map their M nodes.
+    # bounding sphere and box (padded rows included); the compacted node buffer (capacity
+    # ``nodes``) is interpolated (trilinear value + gradient), of which ``needs.nodes`` are
+    # real; the ``walls`` (grain, wall, node block) triples within reach map their nodes.
+    caps = final_c.capacities
+    needs = final_c.needs.to_host()
     cap = int(final_c.capacity)
-    wcap = int(final_c.wall_capacity)
-    out.update(pair_capacity=cap, pairs_in_list=int(final_c.n_pairs_needed),
-               node_capacity=int(final_c.node_capacity),
-               nodes_in_contact_range=int(final_c.n_nodes_needed), wall_capacity=wcap,
-               wall_pairs_in_reach=int(final_c.n_walls_needed))
+    wcap = int(caps.walls)
+    out.update(pair_capacity=cap, pairs_in_list=needs["pairs"], node_capacity=int(caps.nodes),
+               nodes_in_contact_range=needs["nodes"], wall_capacity=wcap,
+               wall_pairs_in_reach=needs["walls"], capacities=caps.as_dict(), needs=needs)
     out["node_transforms_per_step"] = 2 * m_nodes * cap + wcap * m_nodes
     out["node_transforms_per_s"] = out["node_transforms_per_step"] / tps
     out["node_lookups_per_s"] = (out["node_capacity"] + wcap * m_nodes) / tps
     out["reallocations"] = [list(r) for r in bp.reallocations]
     out["cpu_over_wall"] = out["cpu_s"] / max(out["wall_s"], 1e-12)
     out["device"] = str(jax.devices()[0])
+    out["bench"] = "bench_yade"
     return out
 
 
 def worker(spec: str) -> None:
     """Run granjax cases in this process (``--worker`` JSON: dtype and the list of cases)."""
     cfg = json.loads(spec)
-    import jax
-
-    jax.config.update("jax_enable_x64", cfg["dtype"] == "float64")  # benchmark script, not library
+    common.set_precision(cfg["dtype"])
     for case in cfg["cases"]:
         case["dtype"] = cfg["dtype"]
         try:
@@ -267,7 +256,7 @@ def run_granjax(dtype: str, cases: list, timeout: float) -> list:
     """Spawn one worker for ``dtype`` over ``cases``; returns their result dicts."""
     spec = json.dumps(dict(dtype=dtype, cases=cases))
     lines = []
-    proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", spec],
+    proc = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_yade", "--worker", spec],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     timer = threading.Timer(timeout, proc.kill)  # a hung worker is killed, its cases reported
     timer.start()
@@ -401,16 +390,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--quick", action="store_true",
-                    help="N = 50 only, 250 timed steps, float32 point+node and float64 point, no settling")
+                    help="spheres N = 50 only, 250 timed steps, no settling (cases: float32 "
+                         "point+node and float64 point, unless --cases is given)")
     ap.add_argument("--n", type=int, nargs="+", default=[50, 100, 200], help="grain counts (dense)")
     ap.add_argument("--shapes", nargs="+", default=["sphere", "ellipsoid"])
     ap.add_argument("--steps", type=int, default=500, help="timed dense steps per case")
     ap.add_argument("--repeat", type=int, default=3,
                     help="granjax dense runs per case, from the same state; the median is "
                          "reported (YADE runs once: its process start and setup dominate)")
-    ap.add_argument("--cases", nargs="+", default=DEFAULT_CASES,
+    ap.add_argument("--cases", nargs="+", default=None,
                     help="granjax variants LAW:DTYPE[:N,N,...] (no N list: every --n); each "
-                         "costs one compile (~30-60 s on 2 cores) per shape and N")
+                         "costs one compile (~30-60 s on 2 cores) per shape and N; default "
+                         + " ".join(DEFAULT_CASES) + ", --quick: " + " ".join(QUICK_CASES))
     ap.add_argument("--yade-threads", type=int, default=2)
     ap.add_argument("--settle", nargs="*", default=["sphere"],
                     help="shapes of the N = 100 settling run from the lattice (none: skip)")
@@ -432,7 +423,8 @@ def main() -> None:
         return
     if args.quick:
         args.n, args.steps, args.settle, args.shapes = [50], 250, [], ["sphere"]
-        args.cases = QUICK_CASES
+        args.cases = args.cases or QUICK_CASES
+    args.cases = args.cases or DEFAULT_CASES
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if args.repeat < 1:
@@ -449,10 +441,9 @@ def main() -> None:
     if args.settle_dtype not in ("float32", "float64"):
         raise ValueError(f"--settle-dtype must be float32 or float64, got {args.settle_dtype!r}")
 
-    load = os.getloadavg()
-    print(f"# bench_yade: {platform.node()} {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    print(f"# peer folder {PEER}; dense steps {args.steps}; N {args.n}; shapes {args.shapes}")
+    machine = common.print_header("bench_yade", peer=PEER, dense_steps=args.steps, n=args.n,
+                                  shapes=args.shapes)
+    load = machine["load_average"]
     t_all = time.perf_counter()
     dense, settle = [], []
     cases = {dt: [] for dt in ("float32", "float64")}
@@ -510,7 +501,9 @@ def main() -> None:
     dense.sort(key=lambda r: (r.get("shape", ""), r.get("N", 0), r["code"] != "yade",
                               r.get("law", ""), r.get("dtype", "")))
     print_tables(dense, settle)
-    load2 = os.getloadavg()
+    for r in dense + settle:
+        common.emit({k: v for k, v in r.items() if k not in ("rest_history", "params")})
+    load2 = list(os.getloadavg())
     print(f"\n# total {time.perf_counter() - t_all:.0f} s; load average at the end "
           f"{load2[0]:.2f} {load2[1]:.2f} {load2[2]:.2f}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
@@ -518,7 +511,8 @@ def main() -> None:
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
         for r in dense + settle:
             r = {k: v for k, v in r.items() if k not in ("rest_history", "params")}
-            fh.write(json.dumps(dict(r, stamp=stamp, loadavg=[load, load2])) + "\n")
+            fh.write(json.dumps(dict(r, stamp=stamp, loadavg=[load, load2], machine=machine),
+                                default=str) + "\n")
     print(f"# results appended to {args.out}")
 
 

@@ -8,6 +8,10 @@ rest state, and `granjax.dem.Params` for the two contact laws. Also the measurem
 README §3.11 on a granjax state: KE ratio, packing fraction of the central sub-box by point
 sampling of the trilinear level sets, coordination numbers Z_gg and Z_all.
 
+The peer folder is ``$GRANJAX_YADE_PEER``, else ``../shared/peers/yade`` beside the
+repository, else ``/work/shared/peers/yade`` (`PEER`); `state_file` names its exported R1
+rest states.
+
 Units SI throughout. This is benchmark support code, not library code: it never touches
 ``jax_enable_x64`` (the caller chooses the dtype).
 """
@@ -16,9 +20,39 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
+
+#: The repository root (this file is benchmarks/yade_scenario.py).
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _peer() -> str:
+    env = os.environ.get("GRANJAX_YADE_PEER")
+    if env:
+        return os.path.abspath(env)
+    beside = os.path.join(os.path.dirname(ROOT), "shared", "peers", "yade")
+    return beside if os.path.isdir(beside) else "/work/shared/peers/yade"
+
+
+#: The YADE peer folder (settle_box.py, states/, README).
+PEER = _peer()
+#: granjax steps per compiled chunk in the YADE comparisons = YADE's rest-check interval
+#: (peer README §3.11).
+CHUNK = 250
+
+
+def state_file(shape: str, n: int, peer: str | None = None) -> str:
+    """Exported R1 rest state of (shape, N): ``states/{shape}_N{n}_R1.npz``; N = 400:
+    ``..._R1_cont.npz`` (the N = 400 settling needed a second segment, peer README §5)."""
+    suffix = "_cont" if n == 400 else ""
+    p = os.path.join(peer or PEER, "states", f"{shape}_N{n}_R1{suffix}.npz")
+    if not os.path.exists(p):
+        raise ValueError(f"no exported R1 state for shape={shape!r}, N={n}: {p} missing "
+                         "(set GRANJAX_YADE_PEER to the peer folder)")
+    return p
 
 #: Scenario constants of the peer README (§1 table); the export's ``params_json`` overrides them.
 KN = 1.0e5          # N/m, YADE normal stiffness per contact
