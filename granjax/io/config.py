@@ -283,7 +283,9 @@ def _key(path: tuple) -> str:
     return out
 
 
-def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx):
+def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx, base: Any = None):
+    """``value`` validated as ``tp``; ``base``: the field's default, whose values fill a
+    section's missing keys (a section's default may differ from its class's defaults)."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     unit = f" {meta['unit']}" if meta.get("unit") else ""
@@ -298,7 +300,7 @@ def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx):
         errors = []
         for a in rest:
             try:
-                return _convert(a, value, meta, path, ctx)
+                return _convert(a, value, meta, path, ctx, base)
             except ConfigError as err:
                 errors.append(err)
         if len(errors) == 1:
@@ -313,7 +315,8 @@ def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx):
             raise ctx.fail(path, f"must be a mapping (section), got {type(value).__name__}",
                            "keys " + ", ".join(f.name for f in dataclasses.fields(tp)
                                                if f.name not in (meta.get("exclude") or ())))
-        return _from_mapping(tp, value, path, ctx, meta.get("exclude") or ())
+        return _from_mapping(tp, value, path, ctx, meta.get("exclude") or (),
+                             base if isinstance(base, tp) else None)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ctx.fail(path, f"must be a list, got {type(value).__name__} {value!r}", _type_name(tp))
@@ -388,7 +391,15 @@ def _check_range(v, meta, path, ctx, unit):
         raise ctx.fail(path, f"value {v!r} is not one of the choices", _choices_text(meta))
 
 
-def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx, exclude: Iterable[str] = ()):
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx, exclude: Iterable[str] = (), base: Any = None):
     hints = typing.get_type_hints(schema)
     fields = {f.name: f for f in dataclasses.fields(schema) if f.init and f.name not in exclude}
     for k in data:
@@ -402,9 +413,14 @@ def _from_mapping(schema, data: Mapping, path: tuple, ctx: _Ctx, exclude: Iterab
     kwargs = {}
     for name, f in fields.items():
         if name in data:
-            kwargs[name] = _convert(hints[name], data[name], f.metadata, path + (name,), ctx)
+            sub = getattr(base, name) if base is not None else _field_default(f)
+            kwargs[name] = _convert(hints[name], data[name], f.metadata, path + (name,), ctx, sub)
+        elif base is not None:
+            kwargs[name] = getattr(base, name)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ctx.fail(path + (name,), "missing required key", _type_name(hints[name]))
+    if base is not None:  # the fields the job sets keep the section default's values
+        kwargs.update({n: getattr(base, n) for n in exclude if hasattr(base, n)})
     try:
         return schema(**kwargs)
     except ConfigError:
@@ -476,8 +492,13 @@ def dump_config(cfg, *, job: str | None = None) -> str:
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
 
 
-def describe(schema, indent: int = 0, exclude: Iterable[str] = ()) -> str:
-    """Human-readable listing of a schema: key, type, default, range / choices, unit, help."""
+def describe(schema, indent: int = 0, exclude: Iterable[str] = (), defaults: Any = None) -> str:
+    """Human-readable listing of a schema: key, type, default, range / choices, unit, help.
+
+    ``defaults``: an instance whose values are the defaults shown (a section's
+    default, which may differ from its class's field defaults); fields in
+    ``exclude`` are left out.
+    """
     lines = []
     hints = typing.get_type_hints(schema)
     for f in dataclasses.fields(schema):
@@ -485,12 +506,14 @@ def describe(schema, indent: int = 0, exclude: Iterable[str] = ()) -> str:
             continue
         tp = hints[f.name]
         meta = f.metadata
-        if f.default is not dataclasses.MISSING:
-            default = repr(f.default)
+        value = dataclasses.MISSING
+        if defaults is not None:
+            value = getattr(defaults, f.name)
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
         elif f.default_factory is not dataclasses.MISSING:
-            default = "(section)" if dataclasses.is_dataclass(tp) else repr(f.default_factory())
-        else:
-            default = "(required)"
+            value = f.default_factory()
+        default = "(required)" if value is dataclasses.MISSING else repr(value)
         extra = " ".join(x for x in (_range_text(meta), _choices_text(meta) and f"{{{_choices_text(meta)}}}",
                                      meta.get("unit", "")) if x)
         text = f"{' ' * indent}{f.name}: {_type_name(tp) if not dataclasses.is_dataclass(tp) else ''}"
@@ -501,7 +524,8 @@ def describe(schema, indent: int = 0, exclude: Iterable[str] = ()) -> str:
             text += f"  # {meta['help']}"
         lines.append(text.rstrip())
         if dataclasses.is_dataclass(tp):
-            lines.append(describe(tp, indent + 2, meta.get("exclude", ())))
+            section = None if value is dataclasses.MISSING else value
+            lines.append(describe(tp, indent + 2, meta.get("exclude", ()), section))
         elif typing.get_origin(tp) in (tuple, list) and typing.get_args(tp) \
                 and dataclasses.is_dataclass(typing.get_args(tp)[0]):
             lines.append(f"{' ' * (indent + 2)}each entry:")

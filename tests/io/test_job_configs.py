@@ -135,3 +135,12 @@ def test_vae_and_ga_sections_validate_with_the_library_ranges():
         from_dict(sweep, {"ga": {"population": 7}})
     with pytest.raises(ConfigError, match=r"key 'ga.p_mutate': value 1.5 is out of range \(allowed: \[0, 1\]\)"):
         from_dict(sweep, {"ga": {"p_mutate": 1.5}})
+
+
+def test_a_partial_section_keeps_the_jobs_default():
+    from granjax.latent import CPU_CONFIG
+
+    cfg = from_dict(get_job("vae_train").schema, {"model": {"latent_dim": 4}})
+    assert cfg.model == dataclasses.replace(CPU_CONFIG, latent_dim=4)  # not the thesis widths
+    cfg = from_dict(get_job("ellipse_validation").schema, {"setup": {"spacing": 7.0}})
+    assert cfg.setup.mu == 0.0 and cfg.setup.spacing == 7.0  # still frictionless

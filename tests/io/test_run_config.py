@@ -5,8 +5,8 @@ from typing import Literal
 
 import pytest
 
-from granjax.io.config import (ConfigError, apply_overrides, describe, dump_config, from_dict,
-                               load_config, param, read_yaml)
+from granjax.io.config import (ConfigError, apply_overrides, check_fields, describe, dump_config, from_dict,
+                               load_config, param, read_yaml, to_dict)
 
 
 @dataclass(frozen=True)
@@ -137,3 +137,55 @@ def test_dump_round_trip(tmp_path):
     assert load_config(p, Pack, ignore=["job"]) == cfg
     listing = describe(Pack)
     assert "width: float = 108.0  [(0, inf) m]  # inner width" in listing
+
+
+@dataclass(frozen=True)
+class Material:
+    """A library parameter class: ranges on the fields, checked on construction too."""
+
+    dim: int = param(2, choices=(2, 3))
+    stiffness: float = param(1e9, gt=0, unit="N/m")
+    damping: float = param(0.0, ge=0, lt=1)
+    sizes: tuple[int, ...] = param((4, 8), ge=1)
+    skin: float | None = param(None, gt=0)
+    label: str = "m"
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class Study:
+    material: Material = param(default_factory=lambda: Material(damping=0.5), exclude=("dim",))
+    seed: int = param(0, ge=0)
+
+
+def test_check_fields_applies_the_param_ranges_on_construction():
+    Material(skin=None, sizes=(1,), damping=0.0)  # bounds included where ge / le
+    for bad, text in [(dict(stiffness=0.0), "Material.stiffness = 0.0: expected > 0"),
+                      (dict(damping=1.0), "Material.damping = 1.0: expected in [0, 1)"),
+                      (dict(sizes=(4, 0)), "Material.sizes = (4, 0): expected >= 1"),
+                      (dict(dim=4), "Material.dim = 4: expected one of 2, 3"),
+                      (dict(skin=-1.0), "Material.skin = -1.0: expected > 0"),
+                      (dict(stiffness="stiff"), "Material.stiffness = 'stiff': expected > 0")]:
+        with pytest.raises(ValueError) as err:
+            Material(**bad)
+        assert str(err.value) == text
+
+
+def test_excluded_section_fields_are_no_config_keys(tmp_path):
+    cfg = from_dict(Study, {"material": {"stiffness": 5.0}})
+    # the section's default comes from the field's default (damping 0.5), not the class's
+    assert cfg.material == Material(stiffness=5.0, damping=0.5) and cfg.material.dim == 2
+    with pytest.raises(ConfigError, match=r"c.yaml: key 'material.dim': is not a config key here.*"
+                                          r"\(allowed: keys stiffness, damping, sizes, skin, label\)"):
+        from_dict(Study, {"material": {"dim": 3}}, source="c.yaml")
+    with pytest.raises(ConfigError, match=r"key 'material.damping': value 1.5 is out of range \(allowed: \[0, 1\)\)"):
+        from_dict(Study, {"material": {"damping": 1.5}})
+    assert "dim" not in to_dict(Study())["material"]
+    text = dump_config(Study(), job="study")
+    assert "dim" not in text
+    assert load_config(write(tmp_path, text), Study, ignore=["job"]) == Study()
+    listing = describe(Study)
+    assert "dim" not in listing
+    assert "damping: float = 0.5  [[0, 1)]" in listing  # the section's default, the field's range
