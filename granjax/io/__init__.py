@@ -1,7 +1,8 @@
 """Configs, run folders and file export (SPEC X1–X4): the bottom floor of granjax's orchestration.
 
-`granjax.io.config` validates YAML configs into frozen dataclasses (`param`,
-`load_config`, `ConfigError`); `granjax.io.results` writes run folders
+`granjax.io.config` validates configs into frozen dataclasses (`param`,
+`check_fields`, `load_config`, `ConfigError`) read from YAML files and ``--set``
+overrides by `granjax.io.sources`; `granjax.io.results` writes run folders
 atomically and reads them back (`create_run`, `load_run`, checkpoints);
 `granjax.io.vtk` exports grains and contacts for ParaView. It imports nothing
 from the rest of granjax: the library (`granjax.packing`, `granjax.latent`, …)

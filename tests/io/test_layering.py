@@ -35,7 +35,7 @@ def _imports(tree: ast.AST, skip_function: str | None = None) -> list[tuple[int,
 
 def test_io_imports_no_higher_floor():
     files = sorted(IO.glob("*.py"))
-    assert {p.name for p in files} == {"__init__.py", "config.py", "results.py", "vtk.py"}
+    assert {p.name for p in files} == {"__init__.py", "config.py", "results.py", "sources.py", "vtk.py"}
     bad = []
     for p in files:
         # io/__init__.py's module __getattr__ is the one transitional forward of
