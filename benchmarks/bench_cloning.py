@@ -18,8 +18,11 @@ Prints the device, then
    clones per hour and the speed-up; the two libraries must be equal.
 
 Compile time is excluded from 2 and 3 (the cost function is compiled for
-both call sizes first). float32, as in production (no x64). Run:
-``python benchmarks/bench_cloning.py [--single 4] [--batch 32] [--max-generations 500]``.
+both call sizes first). float32, as in production (no x64).
+
+    python -m benchmarks.bench_cloning [--single 4] [--batch 32] [--max-generations 500]
+    python -m benchmarks.bench_cloning --quick      # 1 single clone, 4 streamed, 30 generations
+    python -m benchmarks.bench_cloning --library 32 --workers 2
 """
 
 from __future__ import annotations
@@ -27,10 +30,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import common
 from granjax.cloning import GAParams, clone_2d, clone_library, clone_stream
 from granjax.cloning.cost import population_cost_fn
 from granjax.cloning.ga2d import _CALL_SIZES, initial_control_points, polar_to_xy
@@ -54,15 +57,8 @@ def bench_cost(repeats: int):
         pol = base[None] + np.stack([rng.normal(0, 1, (size, 8)), rng.normal(0, 0.05, (size, 8))], -1)
         xy = jnp.asarray(polar_to_xy(pol), jnp.float32)
         tgt = jnp.asarray(np.tile([0.5, 0.9, 0.6], (size, 1)), jnp.float32)
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(xy, tgt))
-        compile_s = time.perf_counter() - t0
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(xy, tgt))
-            times.append(time.perf_counter() - t0)
-        rows.append((size, compile_s, float(np.median(times)), float(np.min(times))))
+        t = common.first_and_runs(lambda: fn(xy, tgt), repeats=repeats)[0]
+        rows.append((size, t))
     return rows
 
 
@@ -76,13 +72,20 @@ def main():
     parser.add_argument("--library", type=int, default=0,
                         help="targets for the one-process vs multi-process library builder (0: skip)")
     parser.add_argument("--workers", type=int, default=2, help="processes of the library builder")
+    parser.add_argument("--quick", action="store_true",
+                        help="3 repeats, 1 single clone, 4 streamed targets, 30 generations")
     args = parser.parse_args()
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-          f"{len(jax.devices())} device(s), float32")
+    if args.quick:
+        args.repeats, args.single, args.batch, args.max_generations = 3, 1, 4, 30
+    common.set_precision("float32")
+    common.print_header("bench_cloning", max_generations=args.max_generations, pool=args.pool)
     print("\n1. population cost (eq 5.4), one jitted call")
-    print(f"{'P':>5} {'compile s':>10} {'median ms':>10} {'min ms':>8} {'evals/s':>9}")
-    for size, c, med, mn in bench_cost(args.repeats):
-        print(f"{size:>5} {c:>10.2f} {med * 1e3:>10.1f} {mn * 1e3:>8.1f} {size / med:>9.0f}")
+    print(f"{'P':>5} {'first call s':>12} {'median ms':>10} {'min ms':>8} {'evals/s':>9}")
+    for size, t in bench_cost(args.repeats):
+        print(f"{size:>5} {t.compile_s:>12.2f} {t.median * 1e3:>10.1f} {t.best * 1e3:>8.1f} "
+              f"{size / t.median:>9.0f}", flush=True)
+        common.emit(dict(bench="bench_cloning", part="cost", population=size,
+                         evals_per_s=size / t.median, **t.as_dict()))
 
     kw = dict(max_generations=args.max_generations)
     if args.single:
@@ -101,6 +104,8 @@ def main():
         print(f"   per clone: median {np.median(w):.2f} s, p90 {np.percentile(w, 90):.2f} s; "
               f"per generation: {1e3 * w.sum() / (np.sum(gens) + len(gens)):.1f} ms; "
               f"{sum(ok)}/{len(ok)} succeeded")
+        common.emit(dict(bench="bench_cloning", part="single", samples=walls,
+                         generations=[int(g) for g in gens], succeeded=int(sum(ok))))
     if args.batch:
         targets = grid_targets(args.batch, seed=3)
         print(f"\n3. lockstep stream (clone_stream, {args.batch} targets over the grid, "
@@ -118,16 +123,14 @@ def main():
               f"{evals / wall:.0f} evals/s")
         print(f"   3,240 clones (the thesis sweep) at this rate: ~{3240 * wall / args.batch / 3600:.1f} h "
               "(depends on the share of unreachable targets, which run all generations)")
+        common.emit(dict(bench="bench_cloning", part="stream", targets=args.batch, wall_s=wall,
+                         evals_per_s=evals / wall, succeeded=int(sum(r.success for r in res))))
     if args.library:
         bench_library(args.library, args.workers, args.pool, kw)
 
 
 def bench_library(n: int, workers: int, pool: int, kw: dict):
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's experiments/
-    from experiments.rca_sweep import RCASweepConfig, sweep_targets
+    from granjax.jobs.rca_sweep import RCASweepConfig, sweep_targets
 
     _, grid, _ = sweep_targets(RCASweepConfig(realisations=1))
     step = max(1, len(grid) // n)
@@ -145,6 +148,8 @@ def bench_library(n: int, workers: int, pool: int, kw: dict):
               f"succeeded; 3,240 clones at this rate ~{3240 * walls[-1] / len(targets) / 3600:.2f} h")
     same = all(np.array_equal(libs[0].control_points, lb.control_points) for lb in libs[1:])
     print(f"   speed-up with {workers} workers: {walls[0] / walls[1]:.2f}x; libraries equal: {same}")
+    common.emit(dict(bench="bench_cloning", part="library", targets=len(targets),
+                     workers=[1, workers], wall_s=walls, equal=bool(same)))
 
 
 if __name__ == "__main__":

@@ -1,21 +1,22 @@
-"""Benchmark: batched 2D descriptors (R, C, A) of GA-sized populations.
+"""Batched 2D descriptors (R, C, A) of GA-sized populations: compile time and outlines/s.
 
-Prints the device, the compile time (first call, including tracing) and the
-steady-state run time of `granjax.shape.descriptors.descriptors_2d` for
-batches of B outlines with n points, in float32 (the product default) —
-outlines per second. Run: ``python benchmarks/bench_descriptors.py``.
+`granjax.shape.descriptors.descriptors_2d` on batches of B outlines of n points (points on
+an ellipse of area 300 with radial noise, as a GA population), float32 (the product
+default), 500 samples per outline. The first call (tracing and compiling inside
+`descriptors_2d`) is printed apart from the steady state: the median of ``--repeats``
+calls (5 for batches above 100).
+
+    python -m benchmarks.bench_descriptors
+    python -m benchmarks.bench_descriptors --quick      # B = 50, n = 8 16, 3 repeats
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from granjax.shape.descriptors import descriptors_2d
+from benchmarks import common
 
 
 def population(rng, batch: int, n: int) -> np.ndarray:
@@ -26,17 +27,12 @@ def population(rng, batch: int, n: int) -> np.ndarray:
     return np.stack([a * r * np.cos(t), 0.6 * a * r * np.sin(t)], -1).astype(np.float32)
 
 
-def bench(batch: int, n: int, repeats: int) -> tuple[float, float]:
+def bench(batch: int, n: int, repeats: int) -> common.Timing:
+    import jax.numpy as jnp
+    from granjax.shape.descriptors import descriptors_2d
+
     x = jnp.asarray(population(np.random.default_rng(0), batch, n))
-    t0 = time.perf_counter()
-    jax.block_until_ready(descriptors_2d(x))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(descriptors_2d(x))
-        times.append(time.perf_counter() - t0)
-    return compile_s, float(np.median(times))
+    return common.first_and_runs(lambda: descriptors_2d(x), repeats=repeats)[0]
 
 
 def main():
@@ -44,15 +40,20 @@ def main():
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--batches", type=int, nargs="+", default=[50, 1000])
     parser.add_argument("--points", type=int, nargs="+", default=[8, 16, 32, 64])
+    parser.add_argument("--quick", action="store_true", help="B = 50, n = 8 16, 3 repeats")
     args = parser.parse_args()
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-          f"{len(jax.devices())} device(s), float32, 500 samples per outline")
-    print(f"{'B':>6} {'n':>4} {'compile s':>10} {'run ms':>9} {'outlines/s':>11}")
+    if args.quick:
+        args.batches, args.points, args.repeats = [50], [8, 16], 3
+    common.set_precision("float32")
+    common.print_header("bench_descriptors", samples_per_outline=500)
+    print(f"{'B':>6} {'n':>4} {'first call s':>12} {'run ms':>9} {'outlines/s':>11}")
     for batch in args.batches:
         for n in args.points:
-            compile_s, run_s = bench(batch, n, args.repeats if batch <= 100 else 5)
-            print(f"{batch:>6} {n:>4} {compile_s:>10.2f} {run_s * 1e3:>9.2f} "
-                  f"{batch / run_s:>11.0f}")
+            t = bench(batch, n, args.repeats if batch <= 100 else min(args.repeats, 5))
+            print(f"{batch:>6} {n:>4} {t.compile_s:>12.2f} {t.median * 1e3:>9.2f} "
+                  f"{batch / t.median:>11.0f}", flush=True)
+            common.emit(dict(bench="bench_descriptors", batch=batch, points=n,
+                             outlines_per_s=batch / t.median, **t.as_dict()))
 
 
 if __name__ == "__main__":

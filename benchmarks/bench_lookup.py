@@ -10,42 +10,42 @@ body-frame points (float32 and float64), in one command, timed in interleaved ro
   as min/max and 1/h multiplied: gcc vectorises it (AVX2 gathers), the tightest loop of
   the two and the reference the ratios are taken against (the issue's "~6e8 lookups/s on
   one core" is of this kind);
-* ``granjax packed``: ``contact.phi_lookup_linear`` as the narrow phase runs it per
-  culled-in node with the linear interpolant: structure of arrays, one row of the
+* ``granjax packed``: `granjax.dem.lookup.phi_lookup_linear` as the narrow phase runs it
+  per culled-in node with the linear interpolant: structure of arrays, one row of the
   `coefficient_table` per point where `use_coefficient_table` picks it, Φ and ∇Φ written
-  to one [d + 1, N] buffer (`contact.narrow_phase`'s ``packed_lookup``); also without the
-  table (2^d scalar corner gathers), and with Φ [N] and ∇Φ [N, 2] returned separately
-  (XLA gives each output its own fusion);
-* ``granjax vmap``: ``jax.vmap(contact.phi_value_and_grad)`` jit-compiled (the per-point
+  to one [d + 1, N] buffer (`granjax.dem.narrow.narrow_phase`'s ``packed_lookup``); also
+  without the table (2^d scalar corner gathers), and with Φ [N] and ∇Φ [N, 2] returned
+  separately (XLA gives each output its own fusion);
+* ``granjax vmap``: ``jax.vmap(lookup.phi_value_and_grad)`` jit-compiled (the per-point
   form, used with the smooth interpolant);
-* ``granjax narrow phase``: lookups per second inside a full node-law force evaluation
-  (`contact.narrow_phase` on a dense 2D lattice of 900 disks), i.e. with the culling,
-  compaction, frame transforms and segment sums around each lookup.
+* ``granjax narrow phase`` (``--what narrow``): lookups per second inside a full node-law
+  force evaluation (`narrow_phase` on a dense 2D lattice of 900 disks,
+  `benchmarks.scenarios.dense_lattice`), i.e. with the culling, compaction, frame
+  transforms and segment sums around each lookup.
 
-The default 2^17 points are the size of a narrow phase's node buffers (10^4–10^5 slots).
-At 2^20 points granjax's rate per point falls, in float64 by 1.6–2× in some processes,
-while the C loops' does not: they write into one preallocated buffer, each XLA call
-into a fresh 25 MB result (a trivial three-row XLA kernel with such a result also runs at
-half its 2^17 rate per point; docs/benchmarks.md, session 22). ``--points`` sets the size. XLA may use both cores; the C loops are single-threaded, so for the
-per-core ratio (the issue's) pin the command to one core:
+Every granjax program is lowered and compiled first (compile time printed apart). The
+default 2^17 points are the size of a narrow phase's node buffers (10^4–10^5 slots);
+``--points`` sets the size. The C loops write into one preallocated buffer, each XLA call
+into a fresh result array. XLA may use every core; the C loops are single-threaded, so for
+the per-core ratio pin the command to one core. Each (what, dtype) runs in its own process.
 
-    python benchmarks/bench_lookup.py [--points 131072]
-    taskset -c 0 python benchmarks/bench_lookup.py
+    python -m benchmarks.bench_lookup [--points 131072]
+    python -m benchmarks.bench_lookup --quick           # 2^14 points, 3 rounds
+    taskset -c 0 python -m benchmarks.bench_lookup
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
-import importlib
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
-import time
 
 import numpy as np
+
+from benchmarks import common
 
 C_SRC = r"""
 #include <math.h>
@@ -110,23 +110,17 @@ def build_c(tmp):
 def best_of(fns, repeat=15):
     """Best wall time of each of ``fns``, timed in interleaved rounds (a change in the
     shared host's load then hits every candidate alike, not only the one timed then)."""
-    best = [np.inf] * len(fns)
-    for _ in range(repeat):
-        for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
-            fn()
-            best[i] = min(best[i], time.perf_counter() - t0)
-    return best
+    t = common.interleaved(dict(enumerate(fns)), repeat)
+    return [t[i].best for i in range(len(fns))]
 
 
-def run(dtype: str, n_points: int, lib) -> dict:
+def run(dtype: str, n_points: int, lib, repeat: int = 15) -> dict:
+    common.set_precision(dtype)
     import jax
-
-    jax.config.update("jax_enable_x64", dtype == "float64")
     import jax.numpy as jnp
+    from granjax.dem import lookup
     from granjax.shape import disk
 
-    contact = importlib.import_module("granjax.dem.contact")
     r = 1.0
     tmpl = disk(r, n_nodes=100)
     phi = np.ascontiguousarray(np.asarray(tmpl.phi[0]), dtype=dtype)
@@ -161,79 +155,78 @@ def run(dtype: str, n_points: int, lib) -> dict:
         return err
 
     agree("C SoA", soa[0], soa[1:].T)
-    f = jax.jit(jax.vmap(lambda p: contact.phi_value_and_grad(tmpl, 0, p)))
     yj = jnp.asarray(y)
-    t0 = time.perf_counter()
+    f, _, t_compile = common.compile_jit(
+        jax.jit(jax.vmap(lambda p: lookup.phi_value_and_grad(tmpl, 0, p))), yj)
     val, grad = jax.block_until_ready(f(yj))
-    t_compile = time.perf_counter() - t0
     err = agree("vmap", val, grad)
-    # the structure-of-arrays lookup the narrow phase runs (contact.phi_lookup_linear), as
+    # the structure-of-arrays lookup the narrow phase runs (lookup.phi_lookup_linear), as
     # there: the coefficient table where `use_coefficient_table` picks it, Φ and ∇Φ packed
     # into one [d + 1, N] buffer; without the table; and as Φ [N], ∇Φ [N, 2] returned
-    # separately (the form measured up to session 16: each output is its own fusion)
-    table = (contact.coefficient_table(tmpl) if contact.use_coefficient_table(tmpl, n_points)
+    # separately (each output is its own fusion)
+    table = (lookup.coefficient_table(tmpl) if lookup.use_coefficient_table(tmpl, n_points)
              else None)
 
     def packed(pts, tab):
-        v, g = contact.phi_lookup_linear(tmpl, None, pts, tab, columns=True)
+        v, g = lookup.phi_lookup_linear(tmpl, None, pts, tab, columns=True)
         return jnp.stack((v,) + g)
 
-    fp = jax.jit(lambda pts: packed(pts, table))
-    fnt = jax.jit(lambda pts: packed(pts, None))
-    fb = jax.jit(lambda pts: contact.phi_lookup_linear(tmpl, None, pts))
+    fp, _, t_compile_packed = common.compile_jit(jax.jit(lambda pts: packed(pts, table)), yj)
+    fnt = common.compile_jit(jax.jit(lambda pts: packed(pts, None)), yj)[0]
+    fb = common.compile_jit(jax.jit(lambda pts: lookup.phi_lookup_linear(tmpl, None, pts)),
+                            yj)[0]
     for name, fun in (("packed", fp), ("packed, no table", fnt)):
         v = np.asarray(jax.block_until_ready(fun(yj)))
         agree(name, v[0], v[1:].T)
     agree("separate", *jax.block_until_ready(fb(yj)))
     t_c, t_s, t_j, t_p, t_n, t_b = best_of([
-        call_c, call_soa, lambda: jax.block_until_ready(f(yj)),
-        lambda: jax.block_until_ready(fp(yj)), lambda: jax.block_until_ready(fnt(yj)),
-        lambda: jax.block_until_ready(fb(yj))])
+        call_c, call_soa, lambda: f(yj), lambda: fp(yj), lambda: fnt(yj), lambda: fb(yj)],
+        repeat)
     ref = min(t_c, t_s)  # the tighter C loop
     return {"dtype": dtype, "points": n_points, "c_per_s": n_points / t_c,
             "soa_per_s": n_points / t_s, "ref": "C SoA" if t_s <= t_c else "C AoS",
-            "jax_per_s": n_points / t_j, "jax_compile_s": t_compile, "ratio": ref / t_j,
+            "jax_per_s": n_points / t_j, "jax_compile_s": t_compile,
+            "packed_compile_s": t_compile_packed, "ratio": ref / t_j,
             "max_dphi": err, "packed_per_s": n_points / t_p, "packed_ratio": ref / t_p,
             "packed_aos_ratio": t_c / t_p, "table": table is not None,
             "notable_per_s": n_points / t_n, "notable_ratio": ref / t_n,
             "batched_per_s": n_points / t_b, "batched_ratio": ref / t_b}
 
 
-def narrow(dtype: str, steps: int = 20) -> dict:
-    """Culled-in lookups per second inside full force evaluations (2D lattice, 900 disks)."""
+def narrow(dtype: str, repeat: int = 15, n: int = 900) -> dict:
+    """Culled-in lookups per second inside full force evaluations (2D lattice of n disks)."""
+    common.set_precision(dtype)
     import jax
-
-    jax.config.update("jax_enable_x64", dtype == "float64")
-    sys.path.insert(0, os.path.dirname(__file__))
-    from bench_dem import lattice
     from granjax import dem
-    from granjax.shape import disk
+    from granjax.dem.narrow import narrow_phase
+    from benchmarks.scenarios import dense_lattice
 
-    contact = importlib.import_module("granjax.dem.contact")
-    r = 0.01
-    tmpl = disk(r, n_nodes=100)
-    x = lattice(2, 900, r)
-    s = dem.init_state(x, tmpl, orientation=np.random.default_rng(1).uniform(0, 6.3, 900))
-    p = dem.make_params(2, dt=1e-7, k_n=1e9, gravity=np.zeros(2))
-    c = dem.BroadPhase(tmpl, skin=0.2 * r, verbose=False).build(s, p)
-    f = jax.jit(contact.narrow_phase)
+    s, tmpl, p = dense_lattice(2, n)
+    c = dem.BroadPhase(tmpl, skin=0.2 * float(tmpl.radius[0]), verbose=False).build(s, p)
+    f, _, t_compile = common.compile_jit(jax.jit(narrow_phase), s, c, tmpl, p)
     g = jax.block_until_ready(f(s, c, tmpl, p))
-    t, = best_of([lambda: jax.block_until_ready(f(s, c, tmpl, p))])
-    used = int(g.n_nodes)
-    return {"dtype": dtype, "lookups_used": used, "buffer": c.node_capacity,
-            "used_per_s": used / t, "buffer_per_s": c.node_capacity / t, "ms": 1e3 * t}
+    t, = best_of([lambda: f(s, c, tmpl, p)], repeat)
+    used = int(g.nodes.count)
+    cap = int(c.capacities.nodes)
+    return {"dtype": dtype, "N": n, "lookups_used": used, "buffer": cap, "compile_s": t_compile,
+            "used_per_s": used / t, "buffer_per_s": cap / t, "ms": 1e3 * t}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=1 << 17)
     ap.add_argument("--dtype", choices=("float32", "float64"))
-    ap.add_argument("--what", choices=("lookup", "narrow"), default="lookup")
+    ap.add_argument("--what", choices=("lookup", "narrow"))
+    ap.add_argument("--repeat", type=int, default=15, help="interleaved rounds (best reported)")
+    ap.add_argument("--quick", action="store_true",
+                    help="2^14 points, a 2D lattice of 100 disks, 3 rounds")
     a = ap.parse_args()
-    if a.dtype:  # one configuration in this process (x64 is a process-wide switch)
+    if a.quick:
+        a.points, a.repeat = 1 << 14, 3
+    if a.dtype and a.what:  # one configuration in this process (x64 is a process-wide switch)
         if a.what == "lookup":
             with tempfile.TemporaryDirectory() as tmp:
-                r = run(a.dtype, a.points, build_c(tmp))
+                r = run(a.dtype, a.points, build_c(tmp), a.repeat)
             print(f"lookup {r['dtype']}, {r['points']} points: C AoS {r['c_per_s']:.3g}/s, "
                   f"C SoA {r['soa_per_s']:.3g}/s (1 thread; ratios against {r['ref']}); "
                   f"granjax packed (the narrow phase's form"
@@ -242,20 +235,21 @@ def main():
                   f"packed, no table {r['notable_per_s']:.3g}/s = {r['notable_ratio']:.2f}; "
                   f"separate outputs {r['batched_per_s']:.3g}/s = {r['batched_ratio']:.2f}; "
                   f"vmap {r['jax_per_s']:.3g}/s = {r['ratio']:.2f} (compile "
-                  f"{r['jax_compile_s']:.2f} s)  [max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
+                  f"{r['jax_compile_s']:.2f} s; packed {r['packed_compile_s']:.2f} s)  "
+                  f"[max |ΔΦ| {r['max_dphi']:.2g}]", flush=True)
         else:
-            r = narrow(a.dtype)
-            print(f"narrow phase {r['dtype']}: {r['ms']:.2f} ms per evaluation, "
-                  f"{r['lookups_used']} culled-in lookups ({r['used_per_s']:.3g}/s), buffer "
-                  f"{r['buffer']} ({r['buffer_per_s']:.3g} slots/s)", flush=True)
+            r = narrow(a.dtype, a.repeat, n=100 if a.quick else 900)
+            print(f"narrow phase {r['dtype']} N={r['N']}: {r['ms']:.2f} ms per evaluation "
+                  f"(best of {a.repeat}; compile {r['compile_s']:.2f} s), {r['lookups_used']} "
+                  f"culled-in lookups ({r['used_per_s']:.3g}/s), buffer {r['buffer']} "
+                  f"({r['buffer_per_s']:.3g} slots/s)", flush=True)
+        common.emit(dict(bench="bench_lookup", what=a.what, **r))
         return
-    import jax
-
-    print(f"device: {jax.devices()[0]}, {os.cpu_count()} CPU cores", flush=True)
-    for what in ("lookup", "narrow"):
-        for dt in ("float32", "float64"):
-            subprocess.run([sys.executable, __file__, "--dtype", dt, "--what", what,
-                            "--points", str(a.points)], check=True)
+    common.print_header("bench_lookup", points=a.points, repeat=a.repeat)
+    for what in ([a.what] if a.what else ["lookup", "narrow"]):
+        for dt in ([a.dtype] if a.dtype else ["float32", "float64"]):
+            args = ["--dtype", dt, "--what", what, "--points", a.points, "--repeat", a.repeat]
+            common.run_module(__spec__.name, args + (["--quick"] if a.quick else []))
 
 
 if __name__ == "__main__":

@@ -1,45 +1,36 @@
 """Template construction time (SPEC G1): from_outline, from_mesh, canonical shapes, images.
 
-Template construction is host-side numpy (exact geometry, float64), so "compile"
-here is the one-off JAX start-up of `make_template` (first device transfer) and
-the first call of each constructor; "run" is the median of repeated calls.
+Template construction is host-side numpy (exact geometry, float64), so the "first call"
+holds the one-off JAX start-up of `make_template` (first device transfer) and the first
+call of each constructor; "median" is the median of ``--repeat`` further calls.
 
-    python benchmarks/bench_templates.py [--repeat 5]
+    python -m benchmarks.bench_templates [--repeat 5]
+    python -m benchmarks.bench_templates --quick      # 1 repeat
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
-import jax
 import numpy as np
 
-
-def _timed(fn, repeat):
-    t0 = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return out, first, float(np.median(runs))
+from benchmarks import common
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="1 repeat")
     args = parser.parse_args()
-    jax.config.update("jax_enable_x64", True)  # benchmark script, not library code
+    if args.quick:
+        args.repeat = 1
+    common.set_precision("float64")
 
     from granjax.shape import (ellipse, ellipse_outline, ellipsoid, from_labels, from_mesh,
                                from_outline, icosphere, rounded_box, three_disk_clump, to_image,
                                to_mesh, from_image)
 
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), "
-          f"jax {jax.__version__}, float64 on")
+    common.print_header("bench_templates", repeat=args.repeat)
     V, F = icosphere(3)
     ax = np.array([2.0, 1.5, 1.0])
     r_eq = float(np.prod(ax) ** (1 / 3))
@@ -67,7 +58,8 @@ def main():
     cases[-1] = (cases[-1][0], lambda: to_mesh(t_ell, 150))
     print(f"{'case':58s} {'first call (s)':>15s} {'median (s)':>11s}  grid / size")
     for name, fn in cases:
-        out, first, med = _timed(fn, args.repeat)
+        t, out = common.first_and_runs(fn, args.repeat)
+        first, med = t.compile_s, t.median
         if hasattr(out, "phi"):
             info = f"grid {tuple(out.phi.shape[1:])}, {int(out.n_nodes()[0])} nodes"
         elif isinstance(out, tuple) and len(out) == 2:
@@ -76,7 +68,8 @@ def main():
             info = f"grid {tuple(out.templates[0].phi.shape[1:])}"
         else:
             info = f"{np.shape(out)}"
-        print(f"{name:58s} {first:15.3f} {med:11.3f}  {info}")
+        print(f"{name:58s} {first:15.3f} {med:11.3f}  {info}", flush=True)
+        common.emit(dict(bench="bench_templates", case=name, info=info, **t.as_dict()))
 
 
 if __name__ == "__main__":

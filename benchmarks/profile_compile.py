@@ -1,28 +1,26 @@
 """Where the step chunk's compile goes: its XLA fusions counted per source function.
 
 XLA on the CPU emits and optimises one LLVM function per fusion, so the number of fusions a
-piece of code lowers to is a guide to its share of the chunk's compile time (trace, lower
-and compile: 13–20 s in 3D, 11–16 s in 2D for the `bench_compile.py` scenario on the
-2-core CI machine, ~30 ms per fusion). The chunk (`granjax.dem.run._chunk_jit`, with the in-chunk list rebuild) is
-compiled for `bench_compile.scenario`; each fusion of the optimised HLO is attributed, via
-its stack frame, to the innermost granjax (or jax-md) function that produced it. It is a
-guide, not a benchmark: fusions differ in size, and compile times are in `bench_compile.py`.
+piece of code lowers to is a guide to its share of the chunk's compile time. The chunk
+(`granjax.dem.run.run_chunk`, with the in-chunk list rebuild) is lowered and compiled for
+`benchmarks.scenarios.walled_pile` (the `bench_compile` scenario, float64), trace + lower
+and compile timed apart; each fusion of the optimised HLO is attributed, via its stack
+frame, to the innermost granjax (or jax-md) function that produced it. It is a guide, not a
+benchmark: fusions differ in size, and compile times are `bench_compile`'s.
 
-    python benchmarks/profile_compile.py --dim 3
-    python benchmarks/profile_compile.py --dim 2 --depth 2 --hlo chunk2.hlo
+    python -m benchmarks.profile_compile --dim 3
+    python -m benchmarks.profile_compile --quick        # 2D, a 50-step chunk
+    python -m benchmarks.profile_compile --dim 2 --depth 2 --hlo chunk2.hlo
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import importlib
 import os
 import re
-import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmarks import common
 
 SECTIONS = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
 #: Source files whose functions are named in the attribution (others are skipped over).
@@ -81,25 +79,29 @@ def main():
     ap.add_argument("--depth", type=int, default=1, help="functions per call chain")
     ap.add_argument("--top", type=int, default=30)
     ap.add_argument("--hlo", default=None, help="also write the optimised HLO here")
+    ap.add_argument("--chunk", type=int, default=500, help="steps of the compiled chunk")
+    ap.add_argument("--quick", action="store_true", help="2D, a 50-step chunk")
     a = ap.parse_args()
-    import jax
+    if a.quick:
+        a.dim, a.chunk = 2, 50
+    common.set_precision("float64")
+    from granjax.dem.run import run_chunk
+    from benchmarks.scenarios import walled_pile
 
-    jax.config.update("jax_enable_x64", True)
-    from bench_compile import scenario
-
-    run_mod = importlib.import_module("granjax.dem.run")
-    s, tmpl, p, bp, c = scenario(a.dim)
-    t0 = time.perf_counter()
-    low = run_mod._chunk_jit.lower(s, c, tmpl, p, 500, bp.device_carry(), n=500)
-    t1 = time.perf_counter()
-    hlo = low.compile().as_text()
-    t2 = time.perf_counter()
+    common.print_header("profile_compile", dim=a.dim, chunk=a.chunk)
+    s, tmpl, p, bp, c = walled_pile(a.dim)
+    compiled, lower_s, compile_s = common.compile_jit(run_chunk, s, c, tmpl, p, a.chunk,
+                                                      bp.device_carry(), n=a.chunk)
+    hlo = compiled.as_text()
     if a.hlo:
         with open(a.hlo, "w") as f:
             f.write(hlo)
     counts = fusions_by_function(hlo, a.depth)
-    print(f"dim={a.dim}: trace+lower {t1 - t0:.2f} s, compile {t2 - t1:.2f} s, "
+    print(f"dim={a.dim}: trace+lower {lower_s:.2f} s, compile {compile_s:.2f} s, "
           f"{sum(counts.values())} fusions")
+    common.emit(dict(bench="profile_compile", dim=a.dim, chunk=a.chunk, lower_s=lower_s,
+                     compile_s=compile_s, fusions=sum(counts.values()),
+                     top=counts.most_common(a.top)))
     for name, k in counts.most_common(a.top):
         print(f"{k:5d}  {name}")
 

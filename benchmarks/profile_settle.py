@@ -1,33 +1,31 @@
 """Where a settling run's wall time goes: compiles for buffer growth against stepping.
 
 Settles YADE's 2:1 ellipsoids (or spheres) from the lattice of one seed for a fixed number of
-steps (../shared/peers/yade, as `bench_yade.py --settle`), point law, float32, two ways:
+steps (the YADE peer's N = 100 scenario, as ``bench_yade --settle``), point law, float32,
+two ways:
 
 * ``calls``: `bench_yade`'s loop, one `dem.run` of 250 steps at a time (YADE's rest-check
-  interval) with the contacts and broad phase carried over; every call slower than
-  ``--slow`` seconds (a compile: the first chunk or a buffer growth) is printed;
+  interval, `benchmarks.yade_scenario.CHUNK`) with the contacts and broad phase carried
+  over; every call slower than ``--slow`` seconds (a compile: the first chunk or a buffer
+  growth) is printed;
 * ``one``: a single `dem.run` over all the steps.
 
-granjax prints each reallocation. The sum of the slow calls, less their ~250 steps each, is
-the compile time; the rest is stepping (and, in ``calls``, the host work at each call).
+granjax logs each reallocation (logger ``granjax.dem``). The sum of the slow calls, less
+their ~250 steps each, is the compile time; the rest is stepping (and, in ``calls``, the
+host work at each call).
 
-    python benchmarks/profile_settle.py [--shape ellipsoid] [--seed 2] [--steps 10000]
+    python -m benchmarks.profile_settle [--shape ellipsoid] [--seed 2] [--steps 10000]
+    python -m benchmarks.profile_settle --quick      # spheres, 500 steps, calls only
 """
 import argparse
-import os
-import sys
+import logging
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-import bench_yade  # noqa: E402
-import yade_scenario as ys  # noqa: E402
-from granjax import dem  # noqa: E402
-
-CHUNK = bench_yade.CHUNK
+from benchmarks import common
+from benchmarks import yade_scenario as ys
+from benchmarks.yade_scenario import CHUNK
 
 
 def main():
@@ -38,15 +36,24 @@ def main():
     ap.add_argument("--mode", nargs="+", default=["calls", "one"], choices=("calls", "one"))
     ap.add_argument("--slow", type=float, default=3.0,
                     help="a call longer than this (s) is counted as one that compiled")
+    ap.add_argument("--quick", action="store_true", help="spheres, 500 steps, calls only")
     a = ap.parse_args()
+    if a.quick:
+        a.shape, a.steps, a.mode = "sphere", 2 * CHUNK, ["calls"]
     if a.steps < CHUNK:
         raise SystemExit(f"--steps must be at least {CHUNK}, got {a.steps}")
-    sc = ys.load(bench_yade.state_file(a.shape, 100))
+    common.set_precision("float32")
+    import jax
+    from granjax import dem
+
+    logging.basicConfig(level=logging.WARNING, format="  %(name)s: %(message)s")
+    common.print_header("profile_settle", shape=a.shape, seed=a.seed, steps=a.steps)
+    sc = ys.load(ys.state_file(a.shape, 100))
     sc.params["SEED"] = a.seed
     tm = ys.template(sc)
     pr = ys.params(sc, "point")
     x, q, v = ys.lattice(sc)
-    kw = dict(until_rest=False, chunk=CHUNK, check_dt=False, verbose=False, check_overlap=False)
+    kw = dict(rest=None, chunk=CHUNK, checks=dem.Checks(dt=False, overlap=False), verbose=True)
     for mode in a.mode:
         st = dem.init_state(x, tm, orientation=q, v=v)
         t0 = time.perf_counter()
@@ -72,6 +79,8 @@ def main():
                  if mode == "calls" else "")
         print(f"{mode}: {steps} steps in {wall:.1f} s ({1e3 * wall / steps:.2f} ms/step){extra}",
               flush=True)
+        common.emit(dict(bench="profile_settle", mode=mode, shape=a.shape, seed=a.seed,
+                         steps=steps, wall_s=wall, slow_calls=slow))
 
 
 if __name__ == "__main__":

@@ -1,27 +1,27 @@
 """Where one LS-DEM step spends its time: per-fusion CPU time from a `jax.profiler` trace.
 
 Traces ``--calls`` calls of the jit-compiled `granjax.dem.step` on one of YADE's exported
-rest states (../shared/peers/yade, as `bench_yade.py`), reads the trace back with
-`jax.profiler.ProfileData` and prints the events (XLA fusions, scatters, thunks) with the
-largest total duration per call. Each XLA worker thread has its own line, so a fusion split
-over both cores is listed once per thread. The output is a guide to where the time goes. It
-is not a benchmark: tracing adds overhead, and the step times are in `bench_yade.py`.
+rest states (`benchmarks.yade_scenario.state_file`, as `bench_yade`), reads the trace back
+with `jax.profiler.ProfileData` and prints the events (XLA fusions, scatters, thunks) with
+the largest total duration per call. Each XLA worker thread has its own line, so a fusion
+split over several cores is listed once per thread. The output is a guide to where the time
+goes. It is not a benchmark: tracing adds overhead, and the step times are `bench_yade`'s.
 
-    python benchmarks/profile_step.py --shape ellipsoid --law point
-    python benchmarks/profile_step.py --shape sphere --law node --top 40 --hlo step.hlo
+    python -m benchmarks.profile_step --shape ellipsoid --law point
+    python -m benchmarks.profile_step --quick           # spheres N = 50, 5 calls
+    python -m benchmarks.profile_step --shape sphere --law node --top 40 --hlo step.hlo
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import re
 import glob
 import os
-import sys
+import re
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmarks import common
 
 
 def main():
@@ -35,24 +35,29 @@ def main():
     ap.add_argument("--by-rows", action="store_true",
                     help="also total the XLA events by the leading dimension of their output "
                          "(node buffer, wall candidates, pairs, grains)")
+    ap.add_argument("--quick", action="store_true", help="spheres N = 50, 5 calls")
     a = ap.parse_args()
-
+    if a.quick:
+        a.shape, a.n, a.calls = "sphere", 50, 5
+    common.set_precision("float32")
     import jax
     from jax.profiler import ProfileData
 
-    import bench_yade
-    import yade_scenario as ys
+    from benchmarks import yade_scenario as ys
     from granjax import dem
 
-    sc = ys.load(bench_yade.state_file(a.shape, a.n))
+    common.print_header("profile_step", shape=a.shape, n=a.n, law=a.law, calls=a.calls)
+    sc = ys.load(ys.state_file(a.shape, a.n))
     tm, pr = ys.template(sc), ys.params(sc, a.law)
     x, q, v, w = ys.exported_state(sc, "rest")
     st = dem.init_state(x, tm, orientation=q, v=v, w=w)
-    st, contacts, _ = dem.run(st, tm, pr, n_steps=0, until_rest=False, check_dt=False,
+    st, contacts, _ = dem.run(st, tm, pr, n_steps=0, rest=None, checks=dem.Checks(dt=False),
                               verbose=False)
-    fn = jax.jit(lambda s, c: dem.step(s, c, tm, pr))
+    fn, lower_s, compile_s = common.compile_jit(jax.jit(lambda s, c: dem.step(s, c, tm, pr)),
+                                                st, contacts)
     jax.block_until_ready(fn(st, contacts))
-    hlo = fn.lower(st, contacts).compile().as_text()
+    print(f"step: trace+lower {lower_s:.2f} s, compile {compile_s:.2f} s")
+    hlo = fn.as_text()
     if a.hlo:
         with open(a.hlo, "w") as f:
             f.write(hlo)
@@ -70,7 +75,7 @@ def main():
                 total[(line.name, ev.name)] += ev.duration_ns
                 count[(line.name, ev.name)] += 1
     print(f"{a.shape} N={a.n} {a.law} law: per call, largest events first "
-          f"(node buffer {contacts.node_capacity}, nodes listed {int(contacts.nodes.count)})")
+          f"(node buffer {contacts.capacities.nodes}, nodes listed {int(contacts.nodes.count)})")
     for (line, name), ns in total.most_common(a.top):
         print(f"{ns / a.calls / 1e3:9.1f} us  x{count[(line, name)] / a.calls:<5.1f} "
               f"{line[:24]:24s} {name[:90]}")

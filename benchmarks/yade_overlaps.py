@@ -12,22 +12,23 @@ so grains can sink into each other. This script loads YADE's exported rest state
 
 and prints, per state, the grain–grain contacts (Z_gg = 2 C / N), the mean and largest
 overlap of each, and the pairs only the two-sided search finds. The static overlap under
-one grain's weight, m g / k_n, is printed for scale.
+one grain's weight, m g / k_n, is printed for scale. A diagnostic: nothing is timed.
 
-    python benchmarks/yade_overlaps.py [--states ellipsoid_N200_R1 sphere_N200_R1 ...] [--which final]
+    python -m benchmarks.yade_overlaps [--states ellipsoid_N200_R1 sphere_N200_R1 ...] [--which final]
+    python -m benchmarks.yade_overlaps --quick      # sphere_N100_R1 only
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-PEER = os.environ.get("GRANJAX_YADE_PEER",
-                      os.path.join(HERE, "..", "..", "shared", "peers", "yade"))
+from benchmarks import common
+from benchmarks import yade_scenario as ys
+
+PEER = ys.PEER
 DEFAULT = ["sphere_N100_R1", "sphere_N200_R1", "sphere_N400_R1", "ellipsoid_N100_R1",
            "ellipsoid_N200_R1", "ellipsoid_N400_R1"]
 
@@ -40,14 +41,15 @@ def main() -> None:
     ap.add_argument("--which", choices=("rest", "final"), default="rest",
                     help="the exported state: at rest, or at the end of the run (YADE's "
                          "final_contacts_gg counts that one)")
+    ap.add_argument("--quick", action="store_true", help="sphere_N100_R1 only")
     a = ap.parse_args()
-
+    if a.quick:
+        a.states = ["sphere_N100_R1"]
+    common.set_precision("float64")
     import jax
-
-    jax.config.update("jax_enable_x64", True)
-    sys.path.insert(0, HERE)
-    import yade_scenario as ys
     from granjax import dem
+
+    common.print_header("yade_overlaps", peer=a.peer, which=a.which)
 
     cf_jit = jax.jit(dem.contact_forces)
     print("| state | law | Z_gg | contacts | mean overlap, m | max overlap, m | "
