@@ -30,7 +30,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from granjax.shape import descriptors2d as d2
+from granjax.shape import descriptors as d2
 
 def population_cost_fn(params):
     """A jitted ``f(control_xy [P, n, 2], target [P, 3] or [3]) -> (cost [P], terms)``.

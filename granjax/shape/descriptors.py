@@ -1,24 +1,21 @@
 """Morphological descriptors of grains (capabilities M1–M7): the public entry point.
 
-2D descriptors of outlines, batched in JAX, live in `descriptors2d`; 3D
-descriptors of triangle meshes, in numpy/scipy, in `descriptors3d`. This module
-re-exports both. See docs/descriptors.md for what each returns on an ellipse
-or ellipsoid and how roundness behaves with resolution.
+2D descriptors of outlines, batched in JAX, live in `descriptors2d` (polygon
+measures, convexity, aspect ratio, all three at once), `roundness2d` and
+`inscribed2d`; 3D descriptors of triangle meshes, in numpy/scipy, in
+`descriptors3d`. This module re-exports them. See docs/descriptors.md for what
+each returns on an ellipse or ellipsoid and how roundness behaves with
+resolution.
 """
 
 from granjax.shape.descriptors2d import (
-    DEFAULT_SMOOTHING,
-    RoundnessDetails,
     aspect_ratio,
     convex_hull_area,
     convexity,
     descriptors_2d,
-    inscribed_radius,
     polygon_area,
     polygon_centroid,
     polygon_second_moments,
-    roundness,
-    roundness_details,
     self_intersects,
 )
 from granjax.shape.descriptors3d import (
@@ -34,6 +31,8 @@ from granjax.shape.descriptors3d import (
     vertex_weights,
     volume,
 )
+from granjax.shape.inscribed2d import inscribed_radius
+from granjax.shape.roundness2d import DEFAULT_SMOOTHING, RoundnessDetails, roundness, roundness_details
 
 __all__ = [
     "DEFAULT_SMOOTHING", "CurvatureStatistics", "RoundnessDetails", "aspect_ratio",

@@ -21,7 +21,8 @@ import numpy as np
 import shapely
 from scipy import ndimage
 
-from granjax.shape.mesh import from_mesh, signed_volume
+from granjax.shape.mesh import from_mesh
+from granjax.shape.mesh_geometry import signed_volume
 from granjax.shape.outline import as_polygon, from_outline, outline_of, polygon_moments, polygon_sdf
 from granjax.shape.outline import principal_frame_2d
 from granjax.shape.templates import DEFAULT_DENSITY, GrainTemplates

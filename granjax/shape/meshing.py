@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from granjax.shape.levelset import value
-from granjax.shape.mesh import nudge_off_level, signed_volume
+from granjax.shape.mesh import nudge_off_level
+from granjax.shape.mesh_geometry import signed_volume
 from granjax.shape.outline import grid_axes, resample_closed
 from granjax.shape.templates import GrainTemplates, grid_around
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from granjax.shape import descriptors2d as d2
+from granjax.shape import descriptors as d2
 
 
 # ----------------------------------------------------------------------------- shapes

@@ -9,8 +9,8 @@ from granjax.shape import (capsule, disk, ellipse, ellipse_outline, ellipse_sdf,
                            outline_of, polygon_moments, rounded_box, rounded_polygon,
                            rounded_polygon_outline, sphere, superellipse, superquadric,
                            three_disk_clump, three_disk_clump_outline)
-from granjax.shape.library import _ellipsoid_area
-from granjax.shape.mesh import face_areas
+from granjax.shape.canonical3d import ellipsoid_area
+from granjax.shape.mesh_geometry import face_areas
 from granjax.shape.outline import grid_axes
 
 ROUND = 1e-12  # relative: closed forms vs exact constructions in float64 (round-off only)
@@ -192,7 +192,7 @@ def test_ellipsoid_area_formula_matches_spheroid_closed_forms(a, c):
     else:
         e = np.sqrt(1 - a * a / c / c)
         ref = 2 * np.pi * a * a * (1 + c / (a * e) * np.arcsin(e))
-    assert _ellipsoid_area(a, a, c) == pytest.approx(ref, rel=1e-12)
+    assert ellipsoid_area(a, a, c) == pytest.approx(ref, rel=1e-12)
 
 
 def test_box_and_rounded_box():

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from granjax.shape import from_implicit, from_mesh, icosphere, mesh_moments, mesh_sdf
-from granjax.shape.mesh import (_closest_on_triangle, face_areas, quaternion_to_rotation,
-                                surface_nodes, validate_mesh)
+from granjax.shape.mesh import quaternion_to_rotation
+from granjax.shape.mesh_distance import closest_on_triangle
+from granjax.shape.mesh_geometry import face_areas, surface_nodes, validate_mesh
 from granjax.shape.outline import grid_axes
 
 ROUND = 1e-12  # relative: closed forms vs exact mesh formulas in float64
@@ -88,7 +89,7 @@ def test_mesh_sdf_matches_brute_force_and_winding_number(rng):
     d = mesh_sdf(V, F, P)
     best = np.full(len(P), np.inf)
     for f in F:  # brute force: exact closest point on every triangle
-        q, _ = _closest_on_triangle(P, *(np.broadcast_to(V[f[k]], P.shape) for k in range(3)))
+        q, _ = closest_on_triangle(P, *(np.broadcast_to(V[f[k]], P.shape) for k in range(3)))
         best = np.minimum(best, np.linalg.norm(P - q, axis=1))
     np.testing.assert_allclose(np.abs(d), best, atol=1e-14)  # same formula on the same triangle
     # generalised winding number (van Oosterom–Strackee solid angles): 1 inside, 0 outside
