@@ -13,8 +13,7 @@ from scipy.integrate import quad
 from granjax import dem
 from granjax.dem import contact, walls
 from granjax.dem.contact import carry_history
-from granjax.shape import disk, sphere, stack
-from granjax.shape.library import ellipse, ellipsoid
+from granjax.shape import disk, ellipse, ellipsoid, sphere, stack
 
 R = 0.01
 _forces = jax.jit(dem.contact_forces)

@@ -10,8 +10,7 @@ from scipy.integrate import solve_ivp
 from granjax import dem
 from granjax.dem import walls
 from granjax.dem.integrate import rotation_matrix
-from granjax.shape import disk, make_template, sphere, stack
-from granjax.shape.library import ellipse, ellipsoid, rounded_polygon
+from granjax.shape import disk, ellipse, ellipsoid, make_template, rounded_polygon, sphere, stack
 
 from .helpers import simulate
 

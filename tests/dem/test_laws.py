@@ -8,8 +8,7 @@ from scipy.special import beta as beta_fn
 
 from granjax.dem import laws
 from granjax.dem.contact import phi_value, phi_value_and_grad
-from granjax.shape import disk, sphere, stack, value, value_and_grad
-from granjax.shape.library import ellipse, ellipsoid
+from granjax.shape import disk, ellipse, ellipsoid, sphere, stack, value, value_and_grad
 
 
 @pytest.mark.parametrize("p", [1.0, 1.5, 2.0])

@@ -12,8 +12,7 @@ from granjax import dem
 from granjax.dem import walls
 from granjax.dem.contact import phi_value
 from granjax.dem.integrate import rotation_matrix
-from granjax.shape import disk, sphere, stack
-from granjax.shape.library import ellipse, ellipsoid
+from granjax.shape import disk, ellipse, ellipsoid, sphere, stack
 
 from .helpers import simulate
 

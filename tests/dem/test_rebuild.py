@@ -10,8 +10,7 @@ import jax.numpy as jnp
 
 from granjax import dem
 from granjax.dem import walls
-from granjax.shape import disk
-from granjax.shape.library import ellipse
+from granjax.shape import disk, ellipse
 
 contact = importlib.import_module("granjax.dem.contact")
 run_mod = importlib.import_module("granjax.dem.run")
