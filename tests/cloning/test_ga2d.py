@@ -79,24 +79,147 @@ def test_sharp_corner_penalty_counts_corners():
     assert round_t["n_sharp"] == 0
 
 
-def test_variation_keeps_representation_valid():
+def _grain(points):
     _ensure_creator()
     from deap import creator
 
-    rng = random.Random(3)
+    return creator.GranjaxGrain([list(map(float, p)) for p in points])
+
+
+def _within(measured, expected, se, k=5.0):
+    """|measured − expected| ≤ k standard errors: for a correct operator a deviation beyond
+    5 SE has probability 6e-7 (normal approximation, n ≥ 4000 draws here); the draws are
+    seeded, so the test is also deterministic."""
+    return abs(measured - expected) <= k * se
+
+
+def test_mutation_moves_selected_points_by_gaussian_steps_of_the_configured_sigma():
+    # Non-default σ and probability, so a hard-wired default (σ_r = 1, σ_θ = 0.05, p = 0.5)
+    # fails. Radii far from 0 (100 ≫ σ_r), so the reflection |r + Δr| never acts here.
+    params = GAParams(p_point=0.3, sigma_r=0.7, sigma_theta=0.03)
+    n_points, trials = 8, 4000
+    start = np.column_stack([np.full(n_points, 100.0), 2 * np.pi * np.arange(n_points) / n_points])
+    rng = random.Random(11)
+    steps, moved = [], np.zeros((trials, n_points), bool)
+    for t in range(trials):
+        ind = _grain(start)
+        out = _mutate(ind, rng, params)
+        assert out == (ind,) and out[0] is ind  # DEAP's contract: mutated in place, as a 1-tuple
+        after = np.asarray(list(ind))
+        assert after.shape == (n_points, 2) and np.all(np.isfinite(after))
+        d = after - start
+        # A point moves in r and θ together or not at all (one draw per point selects it).
+        changed = d != 0
+        np.testing.assert_array_equal(changed[:, 0], changed[:, 1])
+        moved[t] = changed[:, 0]
+        steps.append(d[changed[:, 0]])
+    steps = np.concatenate(steps)
+    n = len(steps)
+    # Each point moves with probability p_point, independently of its index.
+    p = params.p_point
+    assert _within(moved.mean(), p, np.sqrt(p * (1 - p) / moved.size))
+    for i in range(n_points):
+        assert _within(moved[:, i].mean(), p, np.sqrt(p * (1 - p) / trials)), i
+    # Steps are N(0, σ): mean 0 (SE σ/√n), std σ (SE ≈ σ/√(2n)), a Gaussian's share within
+    # ±1σ, 0.6827 (SE √(q(1 − q)/n)), and Δr, Δθ uncorrelated (SE of r ≈ 1/√n).
+    for k, sigma in ((0, params.sigma_r), (1, params.sigma_theta)):
+        x = steps[:, k]
+        assert _within(x.mean(), 0.0, sigma / np.sqrt(n)), (k, x.mean())
+        assert _within(x.std(ddof=1), sigma, sigma / np.sqrt(2 * n)), (k, x.std(ddof=1))
+        q = 0.6826894921370859
+        assert _within(np.mean(np.abs(x) < sigma), q, np.sqrt(q * (1 - q) / n)), k
+    assert _within(np.corrcoef(steps[:, 0], steps[:, 1])[0, 1], 0.0, 1 / np.sqrt(n))
+
+
+def test_mutation_reflects_radii_at_zero_and_obeys_its_probability_bounds():
+    # Near the origin the radial step is reflected, r' = |r + Δr|: never negative, no mass
+    # at 0 (as clipping would make), and distributed as a folded normal. With r = 0.1 and
+    # σ_r = 1: mean 0.8019 (a redraw of negative radii instead would give 0.835, 10 SE
+    # away), and P(r' < 0.1) = Φ(0) − Φ(−0.2) = 0.0793.
+    from scipy.stats import foldnorm
+
+    params = GAParams(p_point=1.0)
+    rng = random.Random(5)
+    r, th = [], []
+    for _ in range(4000):
+        ind = _grain(np.column_stack([np.full(8, 0.1), np.zeros(8)]))
+        _mutate(ind, rng, params)
+        after = np.asarray(list(ind))
+        r.append(after[:, 0])
+        th.append(after[:, 1])
+    r, th = np.concatenate(r), np.concatenate(th)
+    assert np.all(th != 0)  # p_point = 1: every point moved
+    assert np.all(r > 0)
+    mu = 0.1 / params.sigma_r
+    mean, var = (float(v) for v in foldnorm.stats(mu, scale=params.sigma_r, moments="mv"))
+    assert _within(r.mean(), mean, np.sqrt(var / r.size)), r.mean()
+    below = float(foldnorm.cdf(0.1, mu, scale=params.sigma_r))
+    assert _within(np.mean(r < 0.1), below, np.sqrt(below * (1 - below) / r.size))
+    # p_point = 0: no point moves.
+    start = initial_control_points(0.5, 8, 300.0)
+    ind = _grain(start)
+    for _ in range(100):
+        _mutate(ind, rng, GAParams(p_point=0.0))
+    np.testing.assert_array_equal(np.asarray(list(ind)), start)
+
+
+def test_mutation_and_crossover_are_deterministic_for_a_seed():
     params = GAParams()
     start = initial_control_points(0.5, 8, 300.0)
-    a = creator.GranjaxGrain([list(p) for p in start])
-    b = creator.GranjaxGrain([list(p) for p in start * [1.1, 1.0]])
-    for _ in range(200):
-        _mutate(a, rng, params)
-        _crossover(a, b, rng, params)
-    for ind in (a, b):
-        arr = np.asarray(list(ind))
-        # Still n points of (r, θ), r ≥ 0, finite: the outline (a periodic
-        # spline through them) is closed by construction.
-        assert arr.shape == (8, 2)
-        assert np.all(np.isfinite(arr)) and np.all(arr[:, 0] >= 0)
+
+    def run(seed):
+        rng = random.Random(seed)
+        a, b = _grain(start), _grain(start * [1.1, 1.0])
+        for _ in range(50):
+            _mutate(a, rng, params)
+            _crossover(a, b, rng, params)
+        return np.asarray(list(a)), np.asarray(list(b))
+
+    first, again, other = run(7), run(7), run(8)
+    for x, y in zip(first, again):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(first[0], other[0])
+
+
+def test_crossover_swaps_selected_points_and_keeps_the_rest():
+    # Parents with distinct points at every position, so each child's point says where
+    # it came from.
+    params = GAParams(p_swap=0.3)
+    n_points, trials = 8, 4000
+    p1 = initial_control_points(0.5, n_points, 300.0)
+    p2 = p1 * [1.2, 1.0] + [0.0, 0.01]
+    rng = random.Random(13)
+    swapped = np.zeros((trials, n_points), bool)
+    for t in range(trials):
+        a, b = _grain(p1), _grain(p2)
+        out = _crossover(a, b, rng, params)
+        assert out[0] is a and out[1] is b  # in place, DEAP's mate contract
+        ca, cb = np.asarray(list(a)), np.asarray(list(b))
+        from_2 = np.all(ca == p2, axis=1)
+        # Per position the children hold the parents' two points, exchanged or not: the
+        # point of a is p1's or p2's, b holds the other one; nothing is blended or mutated.
+        assert np.all(from_2 | np.all(ca == p1, axis=1))
+        np.testing.assert_array_equal(cb, np.where(from_2[:, None], p1, p2))
+        # The children do not share a point object (a later in-place change to one
+        # child's point must not change the other).
+        assert not any(x is y for x in a for y in b)
+        swapped[t] = from_2
+    # Each position is swapped with probability p_swap, independently of the others: the
+    # rate per position within 5 SE, and the number of swaps per crossover binomial
+    # (variance n p (1 − p), whose SE is ≈ var·√(2/trials) for this many draws).
+    p = params.p_swap
+    for i in range(n_points):
+        assert _within(swapped[:, i].mean(), p, np.sqrt(p * (1 - p) / trials)), i
+    k = swapped.sum(1)
+    var = n_points * p * (1 - p)
+    assert _within(k.var(ddof=1), var, var * np.sqrt(2 / trials))
+    # p_swap = 0 and 1: the parents unchanged / exchanged whole.
+    a, b = _grain(p1), _grain(p2)
+    _crossover(a, b, rng, GAParams(p_swap=0.0))
+    np.testing.assert_array_equal(np.asarray(list(a)), p1)
+    _crossover(a, b, rng, GAParams(p_swap=1.0))
+    np.testing.assert_array_equal(np.asarray(list(a)), p2)
+    np.testing.assert_array_equal(np.asarray(list(b)), p1)
 
 
 def test_reachable_target_converges_and_remeasures():
