@@ -105,7 +105,7 @@ def dem_case(tree: str, case: str, steps: int, timeout: float) -> dict:
 
 
 def yade_case(tree: str, case: str, steps: int, repeat: int, timeout: float) -> dict:
-    shape, n, spec = case.split("|")
+    shape, n, spec = case.split()  # "sphere 100 point:float32"
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "results.jsonl")
         text, wall = run(tree, "bench_yade", [
@@ -125,7 +125,7 @@ def yade_case(tree: str, case: str, steps: int, repeat: int, timeout: float) -> 
 
 
 def yade_cases(cases: list, ns: list, shapes: list) -> list:
-    """'shape|N|LAW:DTYPE' for every shape, N and case (a case LAW:DTYPE:N,... only at its N)."""
+    """'SHAPE N LAW:DTYPE' for every shape, N and case (a case LAW:DTYPE:N,... only at its N)."""
     out = []
     for shape in shapes:
         for n in ns:
@@ -133,7 +133,7 @@ def yade_cases(cases: list, ns: list, shapes: list) -> list:
                 parts = c.split(":")
                 if len(parts) == 3 and n not in [int(v) for v in parts[2].split(",")]:
                     continue
-                out.append(f"{shape}|{n}|{parts[0]}:{parts[1]}")
+                out.append(f"{shape} {n} {parts[0]}:{parts[1]}")
     return out
 
 

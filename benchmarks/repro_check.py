@@ -11,7 +11,7 @@ On a GPU, scatter-adds (the segment sums of the contact forces) are non-determin
 unless ``XLA_FLAGS=--xla_gpu_deterministic_ops=true``; benchmarks/gpu_check.sh runs this
 twice with that flag and compares.
 
-    python -m benchmarks.repro_check --out /tmp/a.json
+    python -m benchmarks.repro_check --out /tmp/a.json          # --quick: 50 steps
     python -m benchmarks.repro_check --out /tmp/b.json
     python -m benchmarks.repro_check --compare /tmp/a.json /tmp/b.json    # exit 1 if they differ
 """
@@ -53,10 +53,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--quick", action="store_true", help="50 steps")
     ap.add_argument("--out", help="write the fingerprints here (JSON)")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
                     help="compare two --out files; exit status 1 if they differ")
     a = ap.parse_args()
+    if a.quick:
+        a.steps = 50
     if a.compare:
         recs = []
         for path in a.compare:
