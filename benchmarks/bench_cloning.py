@@ -75,8 +75,10 @@ def main():
     parser.add_argument("--quick", action="store_true",
                         help="3 repeats, 1 single clone, 4 streamed targets, 30 generations")
     args = parser.parse_args()
-    if args.quick:
-        args.repeats, args.single, args.batch, args.max_generations = 3, 1, 4, 30
+    if args.quick:  # the options left at their defaults
+        for k, v in dict(repeats=3, single=1, batch=4, max_generations=30).items():
+            if getattr(args, k) == parser.get_default(k):
+                setattr(args, k, v)
     common.set_precision("float32")
     common.print_header("bench_cloning", max_generations=args.max_generations, pool=args.pool)
     print("\n1. population cost (eq 5.4), one jitted call")
