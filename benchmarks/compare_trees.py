@@ -10,9 +10,9 @@ benchmarks/bench_dem.py``. The command-line options used exist in both.
 Printed: one line per process, then a table per benchmark of steps/s per round, the ratio
 new/old of the medians over rounds, and compile time apart:
 
-* ``bench_dem`` (dense lattice, fixed list, ``--dem-steps`` steps): steps/s of the best
-  timed call (the old script reports only its best of 2); compile = trace + lower +
-  compile of the chunk;
+* ``bench_dem`` (dense lattice, fixed list, ``--dem-steps`` steps): steps/s of the best of
+  2 timed calls (all the older script reports; the current one makes an untimed warm-up
+  call first); compile = trace + lower + compile of the chunk;
 * ``bench_yade`` (YADE's exported rest states, ``--skip-yade``): steps/s of the median of
   ``--yade-repeat`` runs; compile = the first chunk's time beyond the steady rate plus the
   setup's first call beyond its second.
@@ -91,8 +91,10 @@ def parse_records(text: str) -> list:
 
 def dem_case(tree: str, case: str, steps: int, timeout: float) -> dict:
     dim, n, dtype = case.split(":")
-    text, wall = run(tree, "bench_dem", ["--dim", dim, "--n", n, "--dtype", dtype,
-                                         "--steps", steps], timeout)
+    args = ["--dim", dim, "--n", n, "--dtype", dtype, "--steps", steps]
+    if is_package(tree):  # best of 2 timed calls, as the older script (which has no --repeat)
+        args += ["--repeat", 2]
+    text, wall = run(tree, "bench_dem", args, timeout)
     recs = [r for r in parse_records(text) if r.get("bench") == "bench_dem"]
     if recs:
         r = recs[-1]
