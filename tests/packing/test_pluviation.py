@@ -54,8 +54,9 @@ def test_bad_setups_are_clear_errors():
 @pytest.fixture(scope="module")
 def resumable():
     """The packing job's config of a small two-shape pluviation, its templates and setup, an
-    uninterrupted 900-step run, and the checkpoints of a run stopped at 600 steps. The
-    resume tests below share them (and so the compiled programs of these shapes)."""
+    uninterrupted 900-step run and its checkpoints, and the checkpoints of a run stopped at
+    600 steps. The resume tests below share them (and so the compiled programs of these
+    shapes)."""
     from granjax.packing import job as J
 
     cfg = J.PackingConfig(
@@ -65,24 +66,44 @@ def resumable():
                             max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8))
     tpl = J._templates(cfg, "")
     setup = J._setup(cfg, tpl.dim)
-    full = pluviate(tpl, [6, 6], seed=1, setup=setup)
+    full_saved: list[PluviationCheckpoint] = []
+    full = pluviate(tpl, [6, 6], seed=1, setup=setup, on_checkpoint=full_saved.append)
     saved: list[PluviationCheckpoint] = []
     partial = Pluviation(**{**setup.__dict__, "max_steps": 600})
     pluviate(tpl, [6, 6], seed=1, setup=partial, on_checkpoint=saved.append)
-    return cfg, tpl, setup, full, saved
+    return cfg, tpl, setup, (full, full_saved), saved
+
+
+def _assert_same_state(a, b):
+    """Bit-identical grains (positions, orientations, velocities, spins, forces, time) and
+    tangential springs of two states / contact lists."""
+    for f in ("x", "orientation", "v", "w", "force", "torque", "time"):
+        np.testing.assert_array_equal(np.asarray(getattr(a[0], f)), np.asarray(getattr(b[0], f)),
+                                      err_msg=f)
+    for f in ("pairs", "ft", "wall_ft"):
+        np.testing.assert_array_equal(np.asarray(getattr(a[1], f)), np.asarray(getattr(b[1], f)),
+                                      err_msg=f)
 
 
 def test_resume_from_checkpoint_equals_uninterrupted_run(resumable):
-    _, tpl, setup, full, saved = resumable
+    _, tpl, setup, (full, full_saved), saved = resumable
     # the job's shapes are the library's (the job adds nothing to the templates)
     np.testing.assert_array_equal(np.asarray(tpl.phi), np.asarray(_templates().phi))
     assert [int(c.steps) for c in saved] == [300, 600]
+    assert [int(c.steps) for c in full_saved] == [300, 600, 900]
+    # A lower step limit does not change the trajectory up to it: the stopped run's
+    # checkpoints are the uninterrupted run's, bit for bit.
+    for a, b in zip(saved, full_saved):
+        _assert_same_state((a.state, a.contacts), (b.state, b.contacts))
     resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=saved[-1])
     assert resumed.steps == full.steps == 900
+    # The last segment did something (every grain moved; the run is not at rest yet), so
+    # the equality below is not that of an unchanged state.
+    assert not full.reached_rest
+    moved = np.linalg.norm(np.asarray(full.state.x) - np.asarray(saved[-1].state.x), axis=1)
+    assert moved.min() > 0 and moved.max() > 0.1
     # Same segments, same contact-list rebuilds, same capacities: bit-identical.
-    np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
-    np.testing.assert_array_equal(np.asarray(resumed.state.v), np.asarray(full.state.v))
-    np.testing.assert_array_equal(np.asarray(resumed.contacts.ft), np.asarray(full.contacts.ft))
+    _assert_same_state((resumed.state, resumed.contacts), (full.state, full.contacts))
 
 
 @pytest.mark.slow
@@ -101,20 +122,71 @@ def test_small_packing_settles_and_measures(tmp_path):
     run = run_config(cfg, out=tmp_path / "runs", progress=False)
     res = load_run(run.path)
     assert res.record["status"] == "complete"
+    tpl = np.load(run.path / "templates.npz")
+    phis, zs = [], []
     for seed in ("0", "1"):
         row = res.results["per_seed"][seed]
-        assert row["reached_rest"]
-        # A settled packing of convex grains: φ well above a gas and below the
-        # hexagonal-disk maximum π/(2√3) ≈ 0.907; Z between 2 and 6.
-        assert row["n_phi"] >= 3
-        assert 0.6 < row["phi"] < 0.907
-        assert 2.0 < row["Z"] < 6.0
-    assert res.results["phi_std"] >= 0
+        assert row["reached_rest"] and row["steps"] < 20000  # at rest before the step limit
+        assert row["n_grains"] == 40
+        assert row["n_phi"] >= 3 and row["n_phi"] + row["n_phi_excluded"] == row["n_rve"]
+        # φ of a random jammed packing in 2D: frictional disks jam down to ≈ 0.77 (μ → ∞),
+        # frictionless bidisperse disks at ≈ 0.84, and ellipses of this aspect ratio
+        # (b/a = 0.6) up to ≈ 0.88; a crystal would be 0.907. With μ = 0.5 and half of
+        # them ellipses, 0.76 < φ < 0.89 (measured 0.834 / 0.827 for seeds 0 / 1).
+        assert 0.76 < row["phi"] < 0.89, row["phi"]
+        arrays = np.load(run.path / f"packing_seed{seed}.npz")
+        # Z recomputed from the saved contacts: the distinct grain partners of each RVE
+        # grain (no RVE grain touches a wall, `measure.rve`), averaged.
+        pairs = np.unique(np.sort(arrays["pairs"], axis=1), axis=0)
+        deg = np.bincount(pairs.ravel(), minlength=40)
+        sel = arrays["rve"]
+        assert row["Z"] == pytest.approx(deg[sel].mean(), rel=1e-12)
+        # Under gravity every RVE grain rests on other grains: one contact cannot carry its
+        # weight and balance its torque (only at an unstable balance), so ≥ 2 (measured
+        # minimum 2 / 3). On average, a stable frictional packing needs Z ≥ d + 1 = 3
+        # (isostatic as μ → ∞), a frictionless one has Z = 2 × degrees of freedom (4 for
+        # disks, ≤ 6 for ellipses, hypostatic); frictional ones lie in between: 3 ≤ Z < 5
+        # for this mix (measured 3.64 / 3.80).
+        assert deg[sel].min() >= 2
+        assert 3.0 <= row["Z"] < 5.0, row["Z"]
+        # At rest by the pluviation's criterion, KE < 1e-4 Σm g R̄ (R̄ the mean bounding
+        # radius): the saved kinetic energy history ends below it, and the translational
+        # energy of the saved velocities is part of that last value.
+        m = tpl["mass"][arrays["template"]]
+        threshold = 1e-4 * m.sum() * 9.81 * tpl["radius"][arrays["template"]].mean()
+        ke_trans = 0.5 * float(np.sum(m[:, None] * arrays["v"] ** 2))
+        assert arrays["ke_history"][-1] < threshold
+        assert ke_trans <= arrays["ke_history"][-1] * (1 + 1e-9)
+        # Every grain's boundary inside the box (walls x = 0 and 12, floor y = 0), up to the
+        # overlap of the soft contacts: k_n = 1e8 is 10× softer than the default (whose
+        # overlaps stay below ~1 % of a radius), and the deepest node is 0.026 into the
+        # floor under the weight of the column (measured); bound 0.06, a tenth of the
+        # smallest half-extent (0.6), where a grain through a wall is a grain size out.
+        x, t, ori = arrays["x"], arrays["template"], arrays["orientation"]
+        c, sn = np.cos(ori)[:, None], np.sin(ori)[:, None]
+        nodes, mask = tpl["nodes"][t], tpl["node_mask"][t].astype(bool)
+        wx = x[:, None, 0] + c * nodes[..., 0] - sn * nodes[..., 1]
+        wy = x[:, None, 1] + sn * nodes[..., 0] + c * nodes[..., 1]
+        assert wx[mask].min() > -0.06 and wx[mask].max() < 12.0 + 0.06 and wy[mask].min() > -0.06
+        assert x.shape == (40, 2) and np.all(arrays["normal_force"] > 0)
+        phis.append(row["phi"])
+        zs.append(row["Z"])
+    # The job's summary: mean and sample standard deviation (ddof = 1) of the per-seed
+    # values, recomputed here; two seeds, two different packings, so a spread > 0.
+    out = res.results
+    assert out["n_seeds"] == 2 and out["all_at_rest"]
+    assert out["phi_mean"] == pytest.approx(np.mean(phis), rel=1e-12)
+    assert out["phi_std"] == pytest.approx(np.std(phis, ddof=1), rel=1e-12)
+    assert out["Z_mean"] == pytest.approx(np.mean(zs), rel=1e-12)
+    assert out["Z_std"] == pytest.approx(np.std(zs, ddof=1), rel=1e-12)
+    assert out["phi_std"] > 0
+    # the grain areas the job reports (and φ divides by) are the shapes' exact ones
+    areas = {s["name"]: s["area"] for s in out["shapes"]}
+    assert areas["disk"] == pytest.approx(np.pi * 0.8**2, rel=1e-9)
+    assert areas["ellipse"] == pytest.approx(np.pi * 1.0 * 0.6, rel=1e-9)
     for f in ("packing_seed0.npz", "templates.npz", "plots/packing_seed0.png",
               "plots/force_chains_seed1.png", "vtk/grains_seed0.vtp", "checkpoints/seed1.npz"):
         assert (run.path / f).exists(), f
-    arrays = np.load(run.path / "packing_seed0.npz")
-    assert arrays["x"].shape == (40, 2) and np.all(arrays["normal_force"] > 0)
     assert (run.path / "plots/rve_study.png").exists()
 
 
@@ -124,18 +196,17 @@ def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path, resumable):
     from granjax.io.results import RunFolder
     from granjax.packing import job as J
 
-    cfg, tpl, setup, full, saved = resumable
+    cfg, tpl, setup, (full, _), saved = resumable
     run = RunFolder(tmp_path)
     run.checkpoint_dir.mkdir(parents=True)
     J._save_checkpoint(run, 0, saved[0])  # the one at 300 steps
     ck = J._load_checkpoint(run, 0, J._like(tpl, cfg, setup))
-    assert int(ck.steps) == 300 and ck.capacity == saved[0].capacity
-    assert (ck.node_capacity, ck.cover_capacity, ck.block_capacity, ck.wall_capacity) == (
-        saved[0].node_capacity, saved[0].cover_capacity, saved[0].block_capacity,
-        saved[0].wall_capacity)
+    assert int(ck.steps) == 300 and ck.capacities == saved[0].capacities
+    # the file holds the checkpoint exactly (no rounding, no dropped history)
+    _assert_same_state((ck.state, ck.contacts), (saved[0].state, saved[0].contacts))
     resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=ck)
-    np.testing.assert_array_equal(np.asarray(resumed.state.x), np.asarray(full.state.x))
-    np.testing.assert_array_equal(np.asarray(resumed.contacts.ft), np.asarray(full.contacts.ft))
+    assert resumed.steps == 900
+    _assert_same_state((resumed.state, resumed.contacts), (full.state, full.contacts))
 
 
 @pytest.mark.slow
@@ -155,7 +226,8 @@ def test_3d_box_deposition_settles_on_the_floor_and_measures():
     weight = 48 * float(tpl.mass[0]) * 9.81
     wall_f = np.asarray(pk.forces.wall_force)  # [N, W, 3]
     floor = int(np.argmax(np.asarray(pk.params.walls.axis)[:, 2]))  # the wall with normal +z
-    assert np.asarray(pk.params.walls.axis)[floor, 2] == 1.0 and W.PLANE == 0
+    assert np.asarray(pk.params.walls.axis)[floor, 2] == 1.0
+    assert int(np.asarray(pk.params.walls.kind)[floor]) == W.PLANE
     up = wall_f[..., 2].sum()
     # At rest the unbalanced-force ratio is < 0.01: the walls carry the weight to ~1 %
     # (3 % allowed for the residual net forces of 48 grains).
@@ -165,7 +237,22 @@ def test_3d_box_deposition_settles_on_the_floor_and_measures():
     # Only grains whose set-Voronoi cell is closed by neighbours count (the others reach a
     # wall or the open top): in this small box, the middle of the middle layer.
     assert out["n_phi"] >= 1 and out["n_phi"] + out["n_phi_excluded"] == out["n_rve"]
-    # φ is a grain volume over its cell volume: in (0, π/(3√2)], the densest sphere packing.
-    assert 0.0 < out["phi"] <= np.pi / (3 * np.sqrt(2)) + 1e-9
-    # Settled spheres in a box touch several neighbours (mechanically stable: Z > 2).
-    assert out["Z"] > 2.0
+    # φ of that cell (or those): a random deposit of frictional spheres lies between random
+    # loose (≈ 0.55) and random close packing (≈ 0.64), and one Voronoi cell's local φ
+    # spreads by ≈ 0.03 about the mean: 0.50 < φ < 0.70 (measured 0.589, one cell).
+    assert 0.50 < out["phi"] < 0.70, out["phi"]
+    # Z recomputed from the engine's contacts: the distinct grain partners of each RVE
+    # grain (none touches a wall), averaged. Under gravity each of them rests on ≥ 3
+    # spheres (fewer cannot hold it but at an unstable balance; measured minimum 3), and
+    # a frictional packing has Z below the frictionless isostatic 2d = 6 (measured 4.13).
+    from granjax.packing import measure as M
+
+    sel = M.rve(np.asarray(pk.state.x), np.asarray(pk.state.active), diameter=6.0, box=pk.box,
+                radius=np.asarray(tpl.radius)[np.asarray(pk.state.template)],
+                touching_wall=pk.touching_wall())
+    assert sel.sum() == out["n_rve"]
+    pairs = np.unique(np.sort(pk.touching_pairs(), axis=1), axis=0)
+    deg = np.bincount(pairs.ravel(), minlength=48)
+    assert out["Z"] == pytest.approx(deg[sel].mean(), rel=1e-12)
+    assert deg[sel].min() >= 3
+    assert 3.0 <= out["Z"] < 6.0, out["Z"]
