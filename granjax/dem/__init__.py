@@ -1,25 +1,31 @@
 """LS-DEM engine for level-set grains in 2D and 3D, one code path (SPEC D1–D8, D10).
 
-Public API: `State`, `Params` (`make_params`), `init_state`, `step`, `run`,
-`remove`, `contact_forces`, `kinetic_energy`, `grain_stress` / `average_stress`
-(Love–Weber, D7); contact lists `Contacts` /
-`BroadPhase`; walls under `granjax.dem.walls`; periodic boundaries with
-`make_params(..., period=..., origin=...)` (minimum image; `granjax.dem.periodic`). See the module docstrings of
-`contact` (detection, action–reaction, history), `laws` (traction law,
-restitution → damping map, tangential spring), `integrate` (frames, Verlet,
-3D splitting rotation), `step` and `run` (driver, rest, overflow).
+Public API: `State`, `Params` (`make_params`), `init_state`, `step`, `run` (with its
+options `Rest`, `Checks`, `Capacities` and its outcome `RunInfo` / `RunStatus`), `remove`,
+`contact_forces`, `kinetic_energy`, `grain_stress` / `average_stress` (Love–Weber, D7);
+contact lists `Contacts` / `BroadPhase`; walls under `granjax.dem.walls`; periodic
+boundaries with `make_params(..., period=..., origin=...)` (minimum image;
+`granjax.dem.periodic`).
+
+Modules, one concept each: `state` (State, Params), `contacts` (the contact list and its
+buffers), `broad` (jax-md candidates → pair list), `sizing` (buffer-size rules), `culling`
+(node and wall lists), `lookup` (level-set lookups), `narrow` (narrow and wall phases),
+`laws` (contact laws, restitution → damping), `integrate` (rotations, Verlet), `step` (one
+time step, forces), `run` (the driver), `walls`, `periodic`, `stress`.
 """
 
 from granjax.dem import periodic, walls
-from granjax.dem.contact import BroadPhase, Contacts
-from granjax.dem.run import RunInfo, run, unbalanced_force_ratio
+from granjax.dem.broad import BroadPhase
+from granjax.dem.contacts import Capacities, Contacts, Needs
+from granjax.dem.run import Checks, Rest, RunInfo, RunStatus, run, unbalanced_force_ratio
 from granjax.dem.state import Params, State, init_state, kinetic_energy, make_params, momentum, remove
 from granjax.dem.step import ContactForces, contact_forces, critical_dt, energy, refresh_forces, step
 from granjax.dem.stress import average_stress, grain_stress
 
 __all__ = [
-    "BroadPhase", "ContactForces", "Contacts", "Params", "RunInfo", "State", "average_stress",
-    "contact_forces", "grain_stress",
-    "critical_dt", "energy", "init_state", "kinetic_energy", "make_params", "momentum", "remove",
-    "periodic", "refresh_forces", "run", "step", "unbalanced_force_ratio", "walls",
+    "BroadPhase", "Capacities", "Checks", "ContactForces", "Contacts", "Needs", "Params",
+    "Rest", "RunInfo", "RunStatus", "State", "average_stress", "contact_forces",
+    "critical_dt", "energy", "grain_stress", "init_state", "kinetic_energy", "make_params",
+    "momentum", "periodic", "refresh_forces", "remove", "run", "step",
+    "unbalanced_force_ratio", "walls",
 ]

@@ -10,12 +10,12 @@ i is x_j + s_ij with the **image shift**
 
     s_ij = −L ∘ round((x_j − x_i) / L)      (0 on non-periodic axes),
 
-computed once per force evaluation (`contact.narrow_phase` stores it in
+computed once per force evaluation (`pair_shift`; `narrow.narrow_phase` stores it in
 `PairGeometry.shift`, `step` passes it on in `ContactForces.shift`) and used for
 everything that pairs x_i with x_j: the pruning of the candidates, the culling
 of nodes, the node transforms of both directions, the torque arms, the relative
 velocity at the contact point and the Love–Weber branch vectors. With
-L_a ≥ 3 × the broad-phase cutoff (2 r_max + skin, checked by `BroadPhase`) a pair
+L_a ≥ 3 × the broad-phase cutoff (2 r_max + skin, checked by `broad.BroadPhase`) a pair
 within reach has exactly one image closer than L_a / 2, so the choice is unique.
 
 Only jax-md sees wrapped positions: its cell list runs on (x − origin) mod L on
@@ -124,6 +124,21 @@ def image_shift(dx, period):
         return jnp.zeros_like(dx)
     per, length = _consts(period, dx.dtype)
     return jnp.where(per, -length * jnp.round(dx / length), 0.0)
+
+
+def pair_shift(x, pairs, period):
+    """[P, d] image shift s of every listed pair: x_j + s is the image of j nearest x_i.
+
+    Exactly 0 on non-periodic axes (and everywhere for period None); padding rows give 0.
+    The one place where the image of a pair is chosen: `narrow.narrow_phase` stores it in
+    `PairGeometry.shift`, and the step, the contact forces and the stresses use that.
+    """
+    n = x.shape[0]
+    if period is None:
+        return jnp.zeros((pairs.shape[0], x.shape[1]), x.dtype)
+    xi = x[jnp.minimum(pairs[:, 0], n - 1)]
+    xj = x[jnp.minimum(pairs[:, 1], n - 1)]
+    return image_shift(xj - xi, period)
 
 
 def min_image(dx, period):

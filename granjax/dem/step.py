@@ -18,6 +18,7 @@ and the same on the world-frame torque).
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 import jax
@@ -25,7 +26,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from granjax.dem import laws
-from granjax.dem.contact import Contacts, PairGeometry, narrow_phase, wall_phase
+from granjax.dem.contacts import Contacts, PairGeometry
+from granjax.dem.narrow import narrow_phase, wall_phase
 from granjax.dem.integrate import (cross, drift_rotation, kick_rotation, omega_cross,
                                    world_angular_velocity)
 from granjax.dem.state import Params, State
@@ -50,6 +52,27 @@ class ContactForces:
     grain_normal: jnp.ndarray   # [N] F^n_i = Σ_j |F^n_ij| (grain–grain and walls), N
     elastic_energy: jnp.ndarray  # [] J
     shift: jnp.ndarray = None   # [P, d] image shift: j acts from x_j + shift (0 if not periodic)
+
+
+class ForceEval(NamedTuple):
+    """One force evaluation (`evaluate_forces`)."""
+
+    force: jnp.ndarray
+    """[N, d] net force (or the contact sums alone, ``contact_sums``), N."""
+    torque: jnp.ndarray
+    """[N] (2D) or [N, 3] net torque (world frame), N·m."""
+    ft: jnp.ndarray
+    """[P, d] the pairs' new tangential springs."""
+    wall_ft: jnp.ndarray
+    """[N, W, d] the walls' new tangential springs."""
+    nodes: Any
+    """the narrow phase's `NodeList` used (rebuilt where it was stale)."""
+    wall_nodes: Any
+    """the wall phase's `WallList` used (None: no walls)."""
+    seen: dict
+    """{buffer: [] int32} what the node-level buffers needed at this evaluation."""
+    contacts: "ContactForces"
+    """the per-contact output."""
 
 
 def _masses(state, templates):
@@ -78,10 +101,9 @@ def _body_and_damping(force, torque, state: State, templates, params: Params):
     return force, torque
 
 
-def _forces(state: State, contacts: Contacts, templates, params: Params, increment: bool,
-            contact_sums: bool = False):
-    """The contact phases and the pair / wall laws at ``state``: (net force, net torque, new
-    tangential springs, new wall springs, buffer needs, node lists, ContactForces).
+def evaluate_forces(state: State, contacts: Contacts, templates, params: Params,
+                    increment: bool, contact_sums: bool = False) -> ForceEval:
+    """The contact phases and the pair / wall laws at ``state`` (a `ForceEval`).
 
     With ``contact_sums`` the first two are the contact sums alone (no gravity, external
     force or damping: `_body_and_damping` adds those), so one evaluation serves several
@@ -107,9 +129,7 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         zt = jnp.zeros((npair,) + (() if d == 2 else (3,)), state.x.dtype)
         zd = jnp.zeros((npair, d), state.x.dtype)
         g = PairGeometry(f_el=zd, k_eff=z, delta=z, point=zd, torque_i=zt, torque_j=zt,
-                         energy=z, n_nodes=jnp.zeros((), jnp.int32), shift=zd,
-                         n_blocks=jnp.zeros((), jnp.int32), nodes=contacts.nodes,
-                         n_cover=jnp.zeros((), jnp.int32))
+                         energy=z, shift=zd, nodes=contacts.nodes)
     # periodic axes: j acts from its image nearest i (the narrow phase's per-pair shift)
     xj = state.x[jc] if params.period is None else state.x[jc] + g.shift
     vi = state.v[ic] + omega_cross(w_world[ic], g.point - state.x[ic])
@@ -118,8 +138,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
     m_eff = jnp.where(inv_sum > 0, 1.0 / jnp.where(inv_sum > 0, inv_sum, 1.0), 0.0)
     nw = params.walls.n_walls
     if nw > 0:
-        wg = wall_phase(state, templates, params, contacts.wall_capacity,
-                        contacts.wall_node_capacity or None, contacts.wall_nodes)
+        wg = wall_phase(state, templates, params, contacts.capacities.walls,
+                        contacts.capacities.wall_nodes or None, contacts.wall_nodes)
         vw = state.v[:, None, :] + omega_cross(
             w_world[:, None] if d == 2 else w_world[:, None, :], wg.point - state.x[:, None, :])
         m_w = jnp.broadcast_to(jnp.where(mobile, m, 0.0)[:, None], (n, nw))
@@ -164,14 +184,13 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         torque = torque + t_w.sum(1)
         fn_grain = fn_grain + fnw.sum(1)
         e_wall = wg.energy.sum()
-        n_walls, n_wall_nodes, wall_nodes = wg.n_nodes, wg.n_blocks, wg.nodes
+        wall_nodes = wg.nodes
     else:
         wg = None
         f_w = jnp.zeros((n, 0, d), state.x.dtype)
         fnw = jnp.zeros((n, 0), state.x.dtype)
         wft = contacts.wall_ft
         e_wall = 0.0
-        n_walls = n_wall_nodes = jnp.zeros((), jnp.int32)
         wall_nodes = contacts.wall_nodes
 
     if not contact_sums:
@@ -183,8 +202,15 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
         wall_overlap=wg.delta if wg is not None else jnp.zeros((n, 0), state.x.dtype),
         wall_touching=fnw > 0, grain_normal=fn_grain,
         elastic_energy=g.energy.sum() + e_wall, shift=g.shift)
-    return (force, torque, ft, wft, (g.n_nodes, n_walls, g.n_blocks, g.n_cover, n_wall_nodes),
-            (g.nodes, wall_nodes), out)
+    zero = jnp.zeros((), jnp.int32)
+    nl = g.nodes if n > 1 else None
+    seen = {"nodes": zero if nl is None else nl.count,
+            "blocks": zero if nl is None else nl.n_blocks,
+            "cover": zero if nl is None or nl.n_cover is None else nl.n_cover,
+            "walls": zero if wg is None else wg.nodes.n_triples,
+            "wall_nodes": zero if wg is None else wg.nodes.count}
+    return ForceEval(force=force, torque=torque, ft=ft, wall_ft=wft, nodes=g.nodes,
+                     wall_nodes=wall_nodes, seen=seen, contacts=out)
 
 
 # The public evaluations are compiled (one program per shape): called op by op, as
@@ -193,8 +219,8 @@ def _forces(state: State, contacts: Contacts, templates, params: Params, increme
 @jax.jit
 def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
     """Recompute ``state.force``/``torque`` at the current configuration without advancing springs."""
-    force, torque, *_ = _forces(state, contacts, templates, params, increment=False)
-    return state.replace(force=force, torque=torque)
+    ev = evaluate_forces(state, contacts, templates, params, increment=False)
+    return state.replace(force=ev.force, torque=ev.torque)
 
 
 @jax.jit
@@ -203,10 +229,10 @@ def contact_forces(state: State, contacts: Contacts, templates, params: Params) 
 
     Evaluated at the given state with the stored tangential history (not advanced).
     """
-    return _forces(state, contacts, templates, params, increment=False)[-1]
+    return evaluate_forces(state, contacts, templates, params, increment=False).contacts
 
 
-def _unbalanced_ratio(f_c, state: State, templates, params: Params, cf: ContactForces):
+def unbalanced_ratio(f_c, state: State, templates, params: Params, cf: ContactForces):
     """mean over free grains of |contact sum + gravity + external force| (no global or local
     damping, which would hide an imbalance) / mean |F_c| over touching grain and wall
     contacts; inf when nothing touches."""
@@ -225,10 +251,10 @@ def _unbalanced_ratio(f_c, state: State, templates, params: Params, cf: ContactF
 
 def step(state: State, contacts: Contacts, templates, params: Params):
     """Advance one time step (velocity Verlet); returns (state, contacts). Pure, jittable."""
-    return _step(state, contacts, templates, params)[:2]
+    return step_with_forces(state, contacts, templates, params)[:2]
 
 
-def _step(state: State, contacts: Contacts, templates, params: Params):
+def step_with_forces(state: State, contacts: Contacts, templates, params: Params):
     """`step`, also returning the step's (ContactForces, contact force sums [N, d]) at the new
     positions (the run driver's rest check and final forces come from them; unused, they
     are dead code under jit)."""
@@ -248,9 +274,9 @@ def _step(state: State, contacts: Contacts, templates, params: Params):
         state.orientation, w_h, inertia, dt)
     q1 = jnp.where(mob_w if d == 3 else mobile, q1, state.orientation)
     mid = state.replace(x=x1, orientation=q1, v=v_h, w=w_h)
-    f_c, t_c, ft, wft, (n_nodes, n_walls, n_blocks, n_cover, n_wn), (nodes, wnodes), cf = _forces(
-        mid, contacts, templates, params, True, contact_sums=True)
-    force, torque = _body_and_damping(f_c, t_c, mid, templates, params)
+    ev = evaluate_forces(mid, contacts, templates, params, True, contact_sums=True)
+    f_c, cf = ev.force, ev.contacts
+    force, torque = _body_and_damping(f_c, ev.torque, mid, templates, params)
     v1 = jnp.where(mob_v, v_h + h * force / m[:, None], 0.0)
     w1 = jax.vmap(kick_rotation, in_axes=(0, 0, 0, 0, None))(q1, w_h, torque, inertia, h)
     w1 = jnp.where(mob_w, w1, 0.0)
@@ -258,15 +284,8 @@ def _step(state: State, contacts: Contacts, templates, params: Params):
     # displacement since the build is the true one even for a grain that crossed the cell.
     moved = jnp.max(jnp.sum((x1 - contacts.x_ref) ** 2, -1))
     contacts = contacts.replace(
-        ft=ft, wall_ft=wft, nodes=nodes, wall_nodes=wnodes,
-        n_nodes_needed=jnp.maximum(contacts.n_nodes_needed, n_nodes),
-        n_wall_nodes_needed=(n_wn if contacts.n_wall_nodes_needed is None
-                             else jnp.maximum(contacts.n_wall_nodes_needed, n_wn)),
-        n_walls_needed=jnp.maximum(contacts.n_walls_needed, n_walls),
-        n_blocks_needed=(n_blocks if contacts.n_blocks_needed is None
-                         else jnp.maximum(contacts.n_blocks_needed, n_blocks)),
-        n_cover_needed=(n_cover if contacts.n_cover_needed is None or n_cover is None
-                        else jnp.maximum(contacts.n_cover_needed, n_cover)),
+        ft=ev.ft, wall_ft=ev.wall_ft, nodes=ev.nodes, wall_nodes=ev.wall_nodes,
+        needs=contacts.needs.raised(**ev.seen),
         stale=contacts.stale | (moved > (0.5 * contacts.skin) ** 2))
     state = state.replace(x=x1, orientation=q1, v=v1, w=w1, force=force, torque=torque,
                           time=state.time + dt)

@@ -159,3 +159,33 @@ def signed_distance(walls_one, x):
     s = jnp.where(kind == PLANE, s_plane, jnp.where(kind == CYLINDER, s_cyl, s_cone))
     n = jnp.where(kind == PLANE, a, jnp.where(kind == CYLINDER, n_cyl, n_cone))
     return s, n
+
+
+def enclosed_domain(walls):
+    """(lo, hi) [d] of the region the walls enclose along each axis (NaN where unbounded).
+
+    Axis-aligned planes bound their axis; a circle (2D) or an axis-aligned cylinder or
+    frustum (3D) with grains inside bounds the axes across it. Used as the cell box of
+    the neighbour list, so grains that spread inside their container never force a
+    reallocation.
+    """
+    kind, point = np.asarray(walls.kind), np.asarray(walls.point)
+    axis, inside = np.asarray(walls.axis), np.asarray(walls.inside)
+    rad = np.maximum(np.asarray(walls.radius), np.asarray(walls.radius_top))
+    d = point.shape[1]
+    lo, hi = np.full(d, -np.inf), np.full(d, np.inf)
+    for w in range(kind.shape[0]):
+        k = int(np.argmax(np.abs(axis[w])))
+        aligned = abs(abs(axis[w, k]) - 1.0) < 1e-12
+        if kind[w] == PLANE and aligned:
+            if axis[w, k] > 0:
+                lo[k] = max(lo[k], point[w, k])
+            else:
+                hi[k] = min(hi[k], point[w, k])
+        elif kind[w] != PLANE and inside[w] > 0 and (d == 2 or aligned):
+            across = [a for a in range(d) if d == 2 or a != k]
+            for a in across:
+                lo[a] = max(lo[a], point[w, a] - rad[w])
+                hi[a] = min(hi[a], point[w, a] + rad[w])
+    ok = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    return np.where(ok, lo, np.nan), np.where(ok, hi, np.nan)

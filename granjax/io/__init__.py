@@ -20,14 +20,3 @@ __all__ = [
     "param", "read_yaml", "save_checkpoint", "to_dict",
 ]
 
-
-def __getattr__(name: str):
-    # Transitional: `run_config` moved up to granjax.jobs. Kept only until
-    # tests/packing/test_pluviation.py imports it from there; then delete this function.
-    if name == "run_config":
-        import warnings
-
-        warnings.warn("granjax.io.run_config moved to granjax.jobs.run_config", DeprecationWarning, stacklevel=2)
-        from granjax.jobs import run_config
-        return run_config
-    raise AttributeError(f"module 'granjax.io' has no attribute {name!r}")

@@ -106,12 +106,8 @@ class PluviationCheckpoint:
     contacts: dem.Contacts
     steps: jnp.ndarray
     """[] int, steps done."""
-    capacity: int = struct.field(pytree_node=False, default=0)
-    node_capacity: int = struct.field(pytree_node=False, default=0)
-    wall_capacity: int = struct.field(pytree_node=False, default=0)
-    block_capacity: int = struct.field(pytree_node=False, default=0)
-    cover_capacity: int = struct.field(pytree_node=False, default=0)
-    wall_node_capacity: int = struct.field(pytree_node=False, default=0)
+    capacities: dem.Capacities = struct.field(pytree_node=False, default=dem.Capacities())
+    """the contact list's buffer sizes at the checkpoint (a resumed run starts with them)."""
 
 
 @dataclasses.dataclass
@@ -261,18 +257,15 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
         state = dem.init_state(x, templates, orientation=orientation, v=v, template=template)
         contacts, steps = None, 0
         # Every buffer automatic: the engine sizes them for the packing the gas heads for
-        # (`granjax.dem.contact`, DENSE_FILL and GAS_*), which spares the run the
-        # growth-and-recompile steps of its loud overflow recovery.
-        capacity = node_capacity = cover_capacity = block_capacity = None
-        wall_capacity = wall_node_capacity = None
+        # (`granjax.dem.sizing`), which spares the run the growth-and-recompile steps of
+        # its loud overflow recovery.
+        capacities = dem.Capacities()
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
-        capacity, node_capacity = resume.capacity, resume.node_capacity
-        cover_capacity = resume.cover_capacity or None
-        wall_node_capacity = resume.wall_node_capacity or None
-        wall_capacity = resume.wall_capacity or None
-        block_capacity = resume.block_capacity or None
+        c = resume.capacities  # (0: not recorded, sized again)
+        capacities = c.replace(cover=c.cover or None, blocks=c.blocks or None,
+                               walls=c.walls or None, wall_nodes=c.wall_nodes or None)
     r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
     skin = 0.35 * r_mean if setup.skin is None else setup.skin
     m = np.asarray(templates.mass)[np.asarray(state.template)]
@@ -280,11 +273,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     # One broad phase for all segments (its jitted helpers compile once). It
     # only proposes candidates; the contact list each segment starts from is a
     # function of (state, previous list, capacities), as after a resume.
-    broad_phase = dem.BroadPhase(templates, skin=skin, capacity=capacity,
-                                 node_capacity=node_capacity, wall_capacity=wall_capacity,
-                                 block_capacity=block_capacity, cover_capacity=cover_capacity,
-                                 wall_node_capacity=wall_node_capacity, domain=(box[0], box[1]),
-                                 verbose=verbose)
+    broad_phase = dem.BroadPhase(templates, skin=skin, capacities=capacities,
+                                 domain=(box[0], box[1]), verbose=verbose)
     t0 = time.perf_counter()
     chunk_times: list[float] = []
     ke_hist: list[float] = []
@@ -301,25 +291,16 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
                 progress({**info, "steps": _base + info["steps"], "max_steps": setup.max_steps})
 
         state, contacts, info = dem.run(
-            state, templates, params, contacts=contacts, n_steps=n, until_rest=True,
-            chunk=setup.chunk, ke_threshold=ke_threshold, broad_phase=broad_phase,
-            unbalanced_threshold=setup.unbalanced, progress=report, verbose=verbose)
+            state, templates, params, contacts=contacts, n_steps=n,
+            rest=dem.Rest(ke_threshold=ke_threshold, unbalanced_threshold=setup.unbalanced),
+            chunk=setup.chunk, broad_phase=broad_phase, progress=report, verbose=verbose)
         steps += info.steps
         ke_hist.extend(info.ke_history)
         reached = info.reached_rest
-        capacity, node_capacity = int(contacts.capacity), int(contacts.node_capacity)
-        wall_capacity = int(contacts.wall_capacity)
-        block_capacity = int(contacts.block_capacity)
-        cover_capacity = int(contacts.cover_capacity)
-        wall_node_capacity = int(contacts.wall_node_capacity) or None
         if on_checkpoint is not None:
             on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
-                                               steps=jnp.asarray(steps), capacity=capacity,
-                                               node_capacity=node_capacity,
-                                               wall_capacity=wall_capacity,
-                                               block_capacity=block_capacity,
-                                               cover_capacity=cover_capacity,
-                                               wall_node_capacity=wall_node_capacity or 0))
+                                               steps=jnp.asarray(steps),
+                                               capacities=contacts.capacities))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).

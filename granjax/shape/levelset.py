@@ -23,58 +23,51 @@ Two interpolants:
 
 from __future__ import annotations
 
-import itertools
-
 import jax
 import jax.numpy as jnp
 
 
-def _safe_norm(v):
-    """|v| with a zero (not NaN) derivative at v = 0 (double-where trick)."""
-    sq = jnp.sum(v * v)
-    nonzero = sq > 0
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+def _axis_weights(t, smooth: bool):
+    """Interpolation weights along one axis at fraction t: linear (offsets 0, 1) or Keys'
+    (a = −1/2) cubic convolution (offsets −1, 0, 1, 2)."""
+    if smooth:
+        t2, t3 = t * t, t * t * t
+        return jnp.stack([0.5 * (-t3 + 2 * t2 - t), 0.5 * (3 * t3 - 5 * t2 + 2),
+                          0.5 * (-3 * t3 + 4 * t2 + t), 0.5 * (t3 - t2)])
+    return jnp.stack([1.0 - t, t])
 
 
-def _linear_value(phi, u, n):
-    d = u.shape[0]
-    i0 = jnp.clip(jnp.floor(u), 0, n - 2).astype(jnp.int32)
-    t = u - i0
-    value = 0.0
-    for corner in itertools.product((0, 1), repeat=d):
-        c = jnp.asarray(corner)
-        w = jnp.prod(jnp.where(c == 1, t, 1.0 - t))
-        value = value + w * phi[tuple(i0 + c)]
-    return value
+def stacked_value(phi, t, origin, spacing, grid_shape, x, *, smooth: bool = False):
+    """Φ of grid ``t`` of a stack ``phi`` [T, *G] at one point ``x`` [d] (``origin`` [d],
+    ``spacing`` and ``grid_shape`` [d] of that grid): the one unbatched interpolant.
 
-
-def _catmull_rom_weights(t):
-    """Keys (a = −1/2) cubic convolution weights for offsets −1, 0, 1, 2."""
-    t2 = t * t
-    t3 = t2 * t
-    return jnp.stack([
-        0.5 * (-t3 + 2 * t2 - t),
-        0.5 * (3 * t3 - 5 * t2 + 2),
-        0.5 * (-3 * t3 + 4 * t2 + t),
-        0.5 * (t3 - t2),
-    ])
-
-
-def _cubic_value(phi, u, n):
-    d = u.shape[0]
-    i0 = jnp.clip(jnp.floor(u), 0, n - 2).astype(jnp.int32)
-    t = u - i0
-    w = [_catmull_rom_weights(t[k]) for k in range(d)]
-    value = 0.0
-    for offs in itertools.product(range(4), repeat=d):
-        # Indices beyond the valid grid are clamped: at the border the stencil
-        # degrades to constant extrapolation of the edge value (still C¹ inside).
-        idx = tuple(jnp.clip(i0[k] + offs[k] - 1, 0, n[k] - 1) for k in range(d))
-        wt = 1.0
-        for k in range(d):
-            wt = wt * w[k][offs[k]]
-        value = value + wt * phi[idx]
-    return value
+    Reads one 2^d (4^d if smooth) block of the stack with a single dynamic slice (a slice
+    gather under vmap, where ``t`` may be traced) instead of 2^d scalar gathers; `value` is
+    this on a stack of one grid. At the border the cubic stencil's indices are clamped to
+    the valid grid (constant extrapolation of the edge value, still C¹ inside).
+    """
+    d = x.shape[0]
+    n = jnp.asarray(grid_shape, jnp.int32)
+    h = spacing
+    u = (x - origin) / h
+    u_c = jnp.clip(u, 0.0, (n - 1).astype(u.dtype))
+    i0 = jnp.clip(jnp.floor(u_c), 0, n - 2).astype(jnp.int32)
+    frac = u_c - i0
+    width = 4 if smooth else 2
+    start = jnp.clip(i0 - 1, 0, n - 4) if smooth else i0
+    t = jnp.asarray(t, jnp.int32)
+    block = jax.lax.dynamic_slice(phi, (t, *[start[k] for k in range(d)]), (1,) + (width,) * d)[0]
+    value = block
+    for k in range(d):
+        w = _axis_weights(frac[k], smooth)
+        if smooth:
+            # stencil index i0 + o − 1, clamped to the valid grid, relative to the block start
+            local = jnp.clip(i0[k] + jnp.arange(4) - 1, 0, n[k] - 1) - start[k]
+            w = jnp.sum(w[:, None] * (local[:, None] == jnp.arange(4)[None, :]), axis=0)
+        value = jnp.tensordot(w, value, axes=([0], [0]))
+    sq = jnp.sum((u - u_c) ** 2)
+    ok = sq > 0
+    return value + h * jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def value(phi, origin, spacing, x, grid_shape=None, *, smooth: bool = False):
@@ -89,10 +82,7 @@ def value(phi, origin, spacing, x, grid_shape=None, *, smooth: bool = False):
       smooth: use the C¹ Catmull-Rom interpolant instead of (bi/tri)linear.
     """
     n = jnp.asarray(phi.shape if grid_shape is None else grid_shape, dtype=jnp.int32)
-    u = (x - origin) / spacing
-    u_c = jnp.clip(u, 0.0, (n - 1).astype(u.dtype))
-    inside = _cubic_value(phi, u_c, n) if smooth else _linear_value(phi, u_c, n)
-    return inside + spacing * _safe_norm(u - u_c)
+    return stacked_value(phi[None], 0, origin, spacing, n, x, smooth=smooth)
 
 
 def value_and_grad(phi, origin, spacing, x, grid_shape=None, *, smooth: bool = False):

@@ -29,8 +29,7 @@ def _scan(state, contacts, templates, params, limit, n: int, every: int):
     return s, c, traj
 
 
-def simulate(state, templates, params, n, *, every=1, skin=None, capacity=None,
-             node_capacity=None):
+def simulate(state, templates, params, n, *, every=1, skin=None, capacities=None):
     """Run n steps on one contact list; returns (state, contacts, traj dict of [n/every, ...]).
 
     The forces before the first step come from the same compiled program, run for one step
@@ -38,8 +37,7 @@ def simulate(state, templates, params, n, *, every=1, skin=None, capacity=None,
     test compiles one program instead of two (`refresh_forces` costs as much to compile as
     a step)."""
     r = float(np.max(np.asarray(templates.radius)))
-    bp = dem.BroadPhase(templates, skin=skin or r, capacity=capacity,
-                        node_capacity=node_capacity, verbose=False)
+    bp = dem.BroadPhase(templates, skin=skin or r, capacities=capacities, verbose=False)
     c = bp.build(state, params)
     p0 = params.replace(dt=jnp.zeros_like(params.dt))
     s0 = _scan(state, c, templates, p0, 1, n, every)[0]

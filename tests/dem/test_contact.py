@@ -11,8 +11,8 @@ import pytest
 from scipy.integrate import quad
 
 from granjax import dem
-from granjax.dem import contact, walls
-from granjax.dem.contact import carry_history
+from granjax.dem import lookup, narrow, walls
+from granjax.dem.contacts import carry_history
 from granjax.shape import disk, ellipse, ellipsoid, sphere, stack
 
 R = 0.01
@@ -150,7 +150,7 @@ def test_history_carry_over_by_key():
 
 @pytest.mark.parametrize("kind", ["ellipse", "stack2d", "ellipsoid"])
 def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
-    # The narrow phase's structure-of-arrays lookup (contact.phi_lookup_linear) against
+    # The narrow phase's structure-of-arrays lookup (lookup.phi_lookup_linear) against
     # vmap(phi_value_and_grad), inside and outside the valid grids, with several templates
     # of different grid shapes, and its gradient with respect to the level-set values:
     # the same arithmetic in another order, so float64 round-off (1e-12 relative).
@@ -165,8 +165,8 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
     y = jnp.asarray(rng.uniform(-4 * r, 4 * r, (2000, d)))  # beyond the grids too
     t = jnp.asarray(rng.integers(0, nt, 2000))
     tt = t if nt > 1 else jnp.zeros(2000, int)
-    per_point = lambda tmpl: jax.vmap(lambda a, b: contact.phi_value_and_grad(tmpl, a, b))(tt, y)
-    batched = lambda tmpl: contact.phi_lookup_linear(tmpl, t if nt > 1 else None, y)
+    per_point = lambda tmpl: jax.vmap(lambda a, b: lookup.phi_value_and_grad(tmpl, a, b))(tt, y)
+    batched = lambda tmpl: lookup.phi_lookup_linear(tmpl, t if nt > 1 else None, y)
     (va, ga), (vb, gb) = batched(tm), per_point(tm)
     outside = np.any(np.abs(np.asarray(y)) > 3 * r, 1)
     assert outside.sum() > 100
@@ -177,8 +177,8 @@ def test_batched_linear_lookup_equals_the_per_point_lookup(kind, rng):
     np.testing.assert_allclose(np.asarray(da), np.asarray(db), rtol=0, atol=1e-12 * np.abs(db).max())
     # the same with the coefficient table (one row of 2^d multilinear coefficients per
     # point: the same interpolant in another form), gradients included
-    tabled = lambda tmpl: contact.phi_lookup_linear(tmpl, t if nt > 1 else None, y,
-                                                    contact.coefficient_table(tmpl))
+    tabled = lambda tmpl: lookup.phi_lookup_linear(tmpl, t if nt > 1 else None, y,
+                                                    lookup.coefficient_table(tmpl))
     vc, gc = tabled(tm)
     np.testing.assert_allclose(np.asarray(vc), np.asarray(vb), rtol=0, atol=1e-12 * r)
     np.testing.assert_allclose(np.asarray(gc), np.asarray(gb), rtol=0, atol=1e-12)
@@ -194,7 +194,7 @@ def test_coefficient_table_reproduces_every_cells_corner_values(d, rng):
     shape = (2, 5, 6, 4)[: d + 1]
     phi = rng.normal(size=shape)
     tmpl = types.SimpleNamespace(phi=jnp.asarray(phi))
-    table = np.asarray(contact.coefficient_table(tmpl)).reshape(shape + (2 ** d,))
+    table = np.asarray(lookup.coefficient_table(tmpl)).reshape(shape + (2 ** d,))
     offs = list(np.ndindex(*(2,) * d))
     cells = (slice(None),) + tuple(slice(0, n - 1) for n in shape[1:])
     for corner in offs:
@@ -234,9 +234,9 @@ def test_node_law_pair_sums_equal_a_per_node_reference(dim, monkeypatch):
     c = bp.build(s, p)
     geoms, grads = [], []
     for threshold in (10**9, 0):  # fused lookup, then the conditional for any buffer size
-        monkeypatch.setattr(contact, "EVALUATE_ONCE_MIN_NODES", threshold)
-        geoms.append(jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c))
-        energy = lambda xx: contact.narrow_phase(s.replace(x=xx), c, tmpl, p).energy.sum()
+        monkeypatch.setattr(narrow, "EVALUATE_ONCE_MIN_NODES", threshold)
+        geoms.append(jax.jit(lambda st, cc: narrow.narrow_phase(st, cc, tmpl, p))(s, c))
+        energy = lambda xx: narrow.narrow_phase(s.replace(x=xx), c, tmpl, p).energy.sum()
         grads.append(np.asarray(jax.jit(jax.grad(energy))(s.x)))
     # the same function either way, so the same gradient (round-off: sums in another order)
     assert np.abs(grads[0]).max() > 0
@@ -254,7 +254,7 @@ def test_node_law_pair_sums_equal_a_per_node_reference(dim, monkeypatch):
         w = np.asarray(tmpl.node_weight[ta])[m]
         world = xs[a] + nodes @ rot[a].T
         y = (world - xs[b]) @ rot[b]
-        phi, grad = jax.vmap(lambda yy: contact.phi_value_and_grad(tmpl, tb, yy))(jnp.asarray(y))
+        phi, grad = jax.vmap(lambda yy: lookup.phi_value_and_grad(tmpl, tb, yy))(jnp.asarray(y))
         pen = np.maximum(-np.asarray(phi), 0.0)
         n = np.asarray(grad) @ rot[b].T
         f = sign * (p.k_n * pen * 0.5 * w)[:, None] * n

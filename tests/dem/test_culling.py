@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import pytest
 
 from granjax import dem
-from granjax.dem import contact, walls
+from granjax.dem import culling, lookup, narrow, walls
 from granjax.shape import capsule, ellipse, ellipsoid, levelset, three_disk_clump
 from granjax.shape.templates import NODE_BLOCK, block_order, stack
 
@@ -30,7 +30,8 @@ def _full_contacts(c, tmpl):
     with `_unculled` templates the narrow phase then looks up every node."""
     total = c.capacity * 2 * tmpl.max_nodes
     k = -(-tmpl.max_nodes // NODE_BLOCK[tmpl.dim])
-    return c.replace(node_capacity=total, cover_capacity=total, block_capacity=c.capacity * 2 * k,
+    return c.replace(capacities=c.capacities.replace(nodes=total, cover=total,
+                                                     blocks=c.capacity * 2 * k),
                      nodes=c.nodes.replace(lip=jnp.zeros_like(c.nodes.lip)))
 
 
@@ -70,14 +71,14 @@ def test_narrow_phase_culling_keeps_every_contributing_node(kind, law, rng):
     bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     c = bp.build(s, p)
     assert c.nodes.one_sided == (law == "master_slave")
-    culled = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))(s, c)
+    culled = jax.jit(lambda st, cc: narrow.narrow_phase(st, cc, tmpl, p))(s, c)
     full_t = _unculled(tmpl)
     c_full = _full_contacts(c, tmpl)
-    full = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))(s, c_full)
+    full = jax.jit(lambda st, cc: narrow.narrow_phase(st, cc, full_t, p))(s, c_full)
     touching = np.asarray(full.delta) > 0
     assert touching.sum() >= 4  # the lattice pitch makes several pairs overlap
-    assert int(culled.n_nodes) < int(full.n_nodes) / 5  # the culling does cull
-    assert int(culled.n_nodes) < int(culled.n_cover)  # and so does the level-set test
+    assert int(culled.nodes.count) < int(full.nodes.count) / 5  # the culling does cull
+    assert int(culled.nodes.count) < int(culled.nodes.n_cover)  # and so does the level-set test
     # Same nonzero terms in the same order: float64 round-off only (1e-12 of the largest).
     for f in ("f_el", "delta", "torque_i", "torque_j", "energy", "k_eff", "point"):
         a, b = np.asarray(getattr(culled, f)), np.asarray(getattr(full, f))
@@ -103,7 +104,7 @@ def test_one_sided_list_is_the_slave_half_of_the_two_sided_list(kind, rng):
         lists[law] = c
     two, one = lists["point"], lists["master_slave"]
     np.testing.assert_array_equal(np.asarray(two.pairs), np.asarray(one.pairs))
-    side = np.asarray(contact.slave_direction(s, two.pairs, tmpl))
+    side = np.asarray(culling.slave_direction(s, two.pairs, tmpl))
     slot, node = np.asarray(two.nodes.slot), np.asarray(two.nodes.node)
     keep = np.asarray(two.nodes.good) & (slot % 2 == side[slot // 2])
     k = int(np.asarray(one.nodes.good).sum())
@@ -150,17 +151,17 @@ def test_level_set_test_keeps_every_node_that_can_touch_before_the_list_goes_sta
         ori1 = np.concatenate([w0 * w1 - np.sum(v0 * v1, 1, keepdims=True),
                                w0 * v1 + w1 * v0 + np.cross(v0, v1)], 1)
     s1 = s.replace(x=jnp.asarray(x1), orientation=jnp.asarray(ori1))
-    assert not bool(contact.node_list_stale(s1, c.nodes, tmpl))
-    nphase = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, tmpl, p))
+    assert not bool(culling.node_list_stale(s1, c.nodes, tmpl))
+    nphase = jax.jit(lambda st, cc: narrow.narrow_phase(st, cc, tmpl, p))
     moved = nphase(s1, c)
     assert int(moved.nodes.n_blocks) == int(c.nodes.n_blocks)  # the list was reused, not rebuilt
     full_t = _unculled(tmpl)
-    fphase = jax.jit(lambda st, cc: contact.narrow_phase(st, cc, full_t, p))
+    fphase = jax.jit(lambda st, cc: narrow.narrow_phase(st, cc, full_t, p))
     full = fphase(s1, _full_contacts(c, tmpl))
 
     def touching_nodes(st, nl):
-        pts = contact._listed_points(st, c.pairs, tmpl, contact._frames(st), nl.slot, nl.node)
-        phi, _ = contact.phi_lookup_linear(tmpl, pts["th"], pts["y"])
+        pts = culling.listed_points(st, c.pairs, tmpl, culling.frames(st), nl.slot, nl.node)
+        phi, _ = lookup.phi_lookup_linear(tmpl, pts["th"], pts["y"])
         return int(np.sum(np.asarray(nl.good) & (np.asarray(phi) < 0)))
 
     # nodes came into contact that were not touching at the build
@@ -170,8 +171,8 @@ def test_level_set_test_keeps_every_node_that_can_touch_before_the_list_goes_sta
         a, b = np.asarray(getattr(moved, f)), np.asarray(getattr(full, f))
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max(), err_msg=f)
     # the check can fail: a cut at a tenth of L·skin misses nodes that touch after the move
-    small = contact.fresh_node_list(s, c.pairs, tmpl, 0.0, None, skin, c.block_capacity,
-                                    c.cover_capacity, c.node_capacity, 0.1 * lip)
+    small = culling.fresh_node_list(s, c.pairs, tmpl, 0.0, None, skin, c.capacities.blocks,
+                                    c.capacities.cover, c.capacities.nodes, 0.1 * lip)
     missed = nphase(s1, c.replace(nodes=small))
     assert np.abs(np.asarray(missed.f_el) - np.asarray(full.f_el)).max() > 1e-3 * np.abs(
         np.asarray(full.f_el)).max()
@@ -255,7 +256,7 @@ def test_culling_keeps_the_nodes_of_a_partner_touching_past_the_farthest_node():
     x[1, axis] = 2 * R + 0.5 * R - overlap
     s = dem.init_state(x, tmpl, orientation=np.tile([1.0, 0, 0, 0], (2, 1)), template=[0, 1])
     p = dem.make_params(3, dt=1e-7, k_n=1e9, gravity=[0.0] * 3)
-    nphase = jax.jit(lambda st, cc, tt: contact.narrow_phase(st, cc, tt, p))
+    nphase = jax.jit(lambda st, cc, tt: narrow.narrow_phase(st, cc, tt, p))
     c = dem.BroadPhase(tmpl, skin=0.1 * R, verbose=False).build(s, p)
     culled = nphase(s, c, tmpl)
     full = nphase(s, _full_contacts(c, tmpl), _unculled(tmpl))
@@ -347,8 +348,8 @@ def test_wall_phase_culling_keeps_every_contributing_node(rng):
         p = dem.make_params(3, dt=1e-7, k_n=1e9 if law == "node" else 1e4, law=law,
                             gravity=[0.0, 0.0, -9.81], walls=box)
         s = dem.init_state(x, tmpl, orientation=ori)
-        culled = jax.jit(contact.wall_phase, static_argnums=3)(s, tmpl, p, n * box.n_walls * k)
-        assert int(culled.n_nodes) < n * box.n_walls * k / 4  # the culling does cull
+        culled = jax.jit(narrow.wall_phase, static_argnums=3)(s, tmpl, p, n * box.n_walls * k)
+        assert int(culled.nodes.n_triples) < n * box.n_walls * k / 4  # the culling does cull
         f, delta, energy = _wall_reference(s, tmpl, p)
         assert np.sum(delta > 0) >= n // 2
         # float64 sums of the same nonzero terms (the reference sums in another order)
@@ -376,13 +377,13 @@ def test_wall_list_keeps_every_node_that_can_touch_before_it_goes_stale(rng):
     cap = n * box.n_walls * k
     p = dem.make_params(3, dt=1e-7, k_n=1e9, gravity=[0.0, 0.0, -9.81], walls=box)
     s = dem.init_state(x, tmpl, orientation=ori)
-    wl = contact.fresh_wall_list(s, tmpl, box, 0.0, skin, cap, cap * NODE_BLOCK[3])
+    wl = culling.fresh_wall_list(s, tmpl, box, 0.0, skin, cap, cap * NODE_BLOCK[3])
     assert 0 < int(wl.count) < cap  # nodes near the floor listed, most nodes not
-    phase = jax.jit(contact.wall_phase, static_argnums=(3, 4))
+    phase = jax.jit(narrow.wall_phase, static_argnums=(3, 4))
     assert float(np.max(np.asarray(phase(s, tmpl, p, cap, wl.row.shape[0], wl).delta))) == 0.0
     # every grain drops by 0.45 skin: the lowest nodes now press 0.15 skin into the floor
     s1 = s.replace(x=s.x - jnp.asarray([0.0, 0.0, 0.45 * skin]))
-    assert not bool(contact.wall_list_stale(s1, wl, tmpl, box))
+    assert not bool(culling.wall_list_stale(s1, wl, tmpl, box))
     moved = phase(s1, tmpl, p, cap, wl.row.shape[0], wl)
     assert int(moved.nodes.count) == int(wl.count)  # the list was reused, not rebuilt
     f, delta, energy = _wall_reference(s1, tmpl, p)
@@ -393,12 +394,12 @@ def test_wall_list_keeps_every_node_that_can_touch_before_it_goes_stale(rng):
         np.testing.assert_allclose(np.asarray(a), b, rtol=0, atol=1e-12 * np.abs(b).max(),
                                    err_msg=name)
     # the check can fail: a list built with a tenth of the skin misses the new contacts
-    thin = contact.fresh_wall_list(s, tmpl, box, 0.0, 0.1 * skin, cap, wl.row.shape[0])
+    thin = culling.fresh_wall_list(s, tmpl, box, 0.0, 0.1 * skin, cap, wl.row.shape[0])
     missed = phase(s1, tmpl, p, cap, wl.row.shape[0], thin.replace(skin=wl.skin))
     assert float(np.abs(np.asarray(missed.f_el) - f).max()) > 0.5 * np.abs(f).max()
     # a wall that moved makes the list stale
     raised = box.replace(point=box.point.at[0, 2].add(1e-3 * skin))
-    assert bool(contact.wall_list_stale(s, wl, tmpl, raised))
+    assert bool(culling.wall_list_stale(s, wl, tmpl, raised))
 
 
 def test_block_buffer_overflow_reallocates_and_matches(rng):
@@ -406,15 +407,14 @@ def test_block_buffer_overflow_reallocates_and_matches(rng):
     x, ori = _cluster(2, 9, rng, 2.6 * R)
     s = dem.init_state(x, tmpl, orientation=ori)
     p = dem.make_params(2, dt=1e-7, k_n=1e9, gravity=[0.0, 0.0])
-    kw = dict(n_steps=40, until_rest=False, chunk=40, check_dt=False, check_overlap=False,
+    kw = dict(n_steps=40, rest=None, chunk=40, checks=dem.Checks(dt=False, overlap=False),
               verbose=False)
-    small = dem.run(s, tmpl, p, block_capacity=1, **kw)
+    small = dem.run(s, tmpl, p, capacities=dem.Capacities(blocks=1), **kw)
     info = small[2]
     assert any(r[0] == "blocks" and r[1] == 1 for r in info.reallocations)
-    assert info.block_capacity > 1
+    assert info.capacities.blocks > 1
     # A run that never overflows, with the buffers the recovered run ended with (so the
     # same compiled program: the comparison is of the recovery, not of two buffer sizes)
-    big = dem.run(s, tmpl, p, capacity=info.capacity, node_capacity=info.node_capacity,
-                  block_capacity=info.block_capacity, cover_capacity=info.cover_capacity, **kw)
+    big = dem.run(s, tmpl, p, capacities=info.capacities, **kw)
     assert big[2].reallocations == [] and big[2].redone_chunks == 0
     np.testing.assert_array_equal(np.asarray(small[0].x), np.asarray(big[0].x))

@@ -90,7 +90,8 @@ def _box_energy(dt, n_steps):
     s = dem.init_state(x, tmpl, v=v)
     p = dem.make_params(2, dt=dt, k_n=1e9, mu=0.0, e_n=1.0, e_t=1.0, smooth=True,
                         walls=walls.box([-1.5 * R, 0.0], [5 * R, 10 * R]))
-    bp = dem.BroadPhase(tmpl, skin=4 * R, node_capacity=600, verbose=False)
+    bp = dem.BroadPhase(tmpl, skin=4 * R, capacities=dem.Capacities(nodes=600),
+                        verbose=False)
     c = bp.build(s, p)
     s1, c1, err = _max_energy_error(s, c, tmpl, p, n_steps)
     assert not bool(c1.stale) and not bool(c1.overflow)

@@ -26,7 +26,7 @@ def setup(request):
                        w=[3.0, 0.0])
     p = dem.make_params(2, dt=1e-6, k_n=1e9 if law == "node" else 1e6, mu=0.3, e_n=0.6,
                         e_t=0.6, gravity=[0, 0], smooth=True, smooth_eps=1e-4 * R, law=law)
-    bp = dem.BroadPhase(tmpl, skin=R, node_capacity=200, verbose=False)
+    bp = dem.BroadPhase(tmpl, skin=R, capacities=dem.Capacities(nodes=200), verbose=False)
     c = bp.build(s, p)
 
     def quantity(phi, k_n, x0):

@@ -7,7 +7,7 @@ import pytest
 from scipy.special import beta as beta_fn
 
 from granjax.dem import laws
-from granjax.dem.contact import phi_value, phi_value_and_grad
+from granjax.dem.lookup import phi_value, phi_value_and_grad
 from granjax.shape import disk, ellipse, ellipsoid, sphere, stack, value, value_and_grad
 
 

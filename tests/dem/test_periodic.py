@@ -9,14 +9,13 @@ import jax.numpy as jnp
 import pytest
 
 from granjax import dem
-from granjax.dem import walls
-from granjax.dem.contact import phi_value
+from granjax.dem import broad, walls
+from granjax.dem.lookup import phi_value
 from granjax.dem.integrate import rotation_matrix
 from granjax.shape import disk, ellipse, ellipsoid, sphere, stack
 
 from .helpers import simulate
 
-contact = importlib.import_module("granjax.dem.contact")
 run_mod = importlib.import_module("granjax.dem.run")
 R = 0.01
 
@@ -170,7 +169,7 @@ def test_periodic_broad_phase_equals_brute_force_minimum_image(d, periodic):
     # move that carries grains across the boundary.
     s1 = s.replace(x=s.x + jnp.asarray(rng.normal(scale=1.5 * R, size=x.shape)))
     nb, lo, hi = bp.device_carry()
-    dev, _, ok = jax.jit(contact.device_rebuild, static_argnames=("period",))(
+    dev, _, ok = jax.jit(broad.device_rebuild, static_argnames=("period",))(
         s1, c, nb, lo, hi, tmpl.culling_radius[s1.template], period=p.period)
     assert bool(ok)
     assert _listed(dev, n) == _brute_pairs(np.asarray(s1.x), radius, skin, period)
@@ -206,7 +205,7 @@ def test_pair_crossing_the_cell_many_times_collides_at_the_analytic_time():
     phi_r = float(phi_value(tmpl, 0, jnp.array([R, 0.0])))
     d_c = 2 * R - min(phi_l, phi_r)
     n_first = int(np.ceil((2 * R + gap - d_c) / (v_rel * dt)))  # first step with d < d_c
-    kw = dict(until_rest=False, chunk=500, verbose=False)
+    kw = dict(rest=None, chunk=500, verbose=False)
     before = run_mod.TRACE_COUNT["chunk"]
     s1, c1, i1 = dem.run(s, tmpl, p, n_steps=n_first - 2, **kw)
     # No interaction before contact: forces exactly zero, velocities untouched.
@@ -220,7 +219,7 @@ def test_pair_crossing_the_cell_many_times_collides_at_the_analytic_time():
     assert abs(t_first - t0) <= max(abs(phi_l), abs(phi_r)) / v_rel + 2 * dt
     n_rest = int(np.ceil(1.5 * t_c / dt))
     s3, c3, i3 = dem.run(s2, tmpl, p, n_steps=n_rest, contacts=c2, broad_phase=i2.broad_phase,
-                         check_overlap=False, **kw)
+                         checks=dem.Checks(overlap=False), **kw)
     # The chunk was compiled once for all three calls and all in-chunk rebuilds.
     assert run_mod.TRACE_COUNT["chunk"] - before <= 1
     assert i1.rebuilds + i2.rebuilds + i3.rebuilds > 100  # every ~0.1 R of drift
@@ -356,8 +355,7 @@ def test_periodic_chunk_is_reused_across_rebuilds():
     p = dem.make_params(2, dt=2e-5, k_n=1e8, mu=0.5, e_n=0.5, e_t=0.5, gravity=[0, 0],
                         period=length)
     before = run_mod.TRACE_COUNT["chunk"]
-    s1, c1, info = dem.run(s, tmpl, p, n_steps=2000, until_rest=False, chunk=1000,
-                           verbose=False)
+    s1, c1, info = dem.run(s, tmpl, p, n_steps=2000, rest=None, chunk=1000, verbose=False)
     traces = run_mod.TRACE_COUNT["chunk"] - before
     assert info.rebuilds >= 10
     assert np.any(np.abs(np.asarray(s1.x) - x) > 0.5 * R)
@@ -368,11 +366,9 @@ def test_periodic_chunk_is_reused_across_rebuilds():
     # Same start, same capacities again (as in test_run): no new compilation, same result
     # (the jax-md list's sizes depend on the start state, so the same one is used).
     mid = run_mod.TRACE_COUNT["chunk"]
-    s2, _, info2 = dem.run(s, tmpl, p, n_steps=2000, until_rest=False, chunk=1000,
-                           capacity=info.capacity, node_capacity=info.node_capacity,
-                           block_capacity=info.block_capacity, wall_capacity=info.wall_capacity,
-                           cover_capacity=info.cover_capacity,
-                           wall_node_capacity=info.wall_node_capacity or None, verbose=False)
+    caps = info.capacities.replace(wall_nodes=info.capacities.wall_nodes or None)
+    s2, _, info2 = dem.run(s, tmpl, p, n_steps=2000, rest=None, chunk=1000, capacities=caps,
+                           verbose=False)
     assert info2.rebuilds == info.rebuilds and not info2.reallocations
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # The chunks that overflowed were redone from their start state: bit-reproducible.

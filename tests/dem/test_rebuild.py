@@ -9,10 +9,9 @@ import jax
 import jax.numpy as jnp
 
 from granjax import dem
-from granjax.dem import walls
+from granjax.dem import broad, culling, narrow, sizing, walls
 from granjax.shape import disk, ellipse
 
-contact = importlib.import_module("granjax.dem.contact")
 run_mod = importlib.import_module("granjax.dem.run")
 R = 0.01
 
@@ -43,13 +42,13 @@ def test_device_rebuild_equals_host_build_and_carries_history():
     s1 = s.replace(x=s.x + jnp.asarray(rng.normal(scale=0.4 * R, size=s.x.shape)))
     nb, lo, hi = bp.device_carry()
     radius = tmpl.culling_radius[s1.template]
-    dev, nb1, ok = jax.jit(contact.device_rebuild)(s1, c0, nb, lo, hi, radius)
+    dev, nb1, ok = jax.jit(broad.device_rebuild)(s1, c0, nb, lo, hi, radius)
     host = bp.build(s1, p, old=c0)
     assert bool(ok)
     np.testing.assert_array_equal(np.asarray(dev.pairs), np.asarray(host.pairs))
     np.testing.assert_array_equal(np.asarray(dev.ft), np.asarray(host.ft))  # same key matching
     np.testing.assert_array_equal(np.asarray(dev.x_ref), np.asarray(s1.x))
-    assert int(dev.n_pairs_needed) == int(host.n_pairs_needed) and not bool(dev.stale)
+    assert int(dev.needs.pairs) == int(host.needs.pairs) and not bool(dev.stale)
     # Pairs kept across the rebuild kept their history; new pairs start at zero.
     old = {tuple(k): float(f[0]) for k, f in zip(np.asarray(c0.pairs), np.asarray(ft)) if k[0] < n}
     for k, f in zip(np.asarray(dev.pairs), np.asarray(dev.ft)):
@@ -60,13 +59,14 @@ def test_device_rebuild_equals_host_build_and_carries_history():
 def test_device_rebuild_refuses_when_a_buffer_must_grow():
     s, tmpl, p = _gas()
     # A pair list sized for the gas (an automatic one has room for a dense packing).
-    needed = int(dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(s, p).n_pairs_needed)
-    bp = dem.BroadPhase(tmpl, skin=0.5 * R, capacity=needed + 2, verbose=False)
+    needed = int(dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False).build(s, p).needs.pairs)
+    bp = dem.BroadPhase(tmpl, skin=0.5 * R, capacities=dem.Capacities(pairs=needed + 2),
+                        verbose=False)
     c0 = bp.build(s, p)
     # Squeeze the grains together: more pairs than the list's capacity.
     s1 = s.replace(x=0.5 * s.x)
     nb, lo, hi = bp.device_carry()
-    dev, _, ok = jax.jit(contact.device_rebuild)(s1, c0.replace(stale=jnp.ones((), bool)), nb,
+    dev, _, ok = jax.jit(broad.device_rebuild)(s1, c0.replace(stale=jnp.ones((), bool)), nb,
                                                  lo, hi, tmpl.culling_radius[s1.template])
     assert not bool(ok)
     np.testing.assert_array_equal(np.asarray(dev.pairs), np.asarray(c0.pairs))  # untouched
@@ -82,17 +82,17 @@ def test_in_chunk_rebuilds_reproduce_the_host_rebuild_path():
     c = bp.build(s, p)
     # the forces before the first step from the same program run for one step with dt = 0,
     # as `dem.run` does (nothing moves): one program to compile, not two
-    s0 = run_mod._chunk_jit(s, c, tmpl, p.replace(dt=jnp.zeros_like(p.dt)), 1,
+    s0 = run_mod.run_chunk(s, c, tmpl, p.replace(dt=jnp.zeros_like(p.dt)), 1,
                             bp.device_carry(), n=600)[0]
     s = s.replace(force=s0.force, torque=s0.torque)
-    s_dev, c_dev, done, _, _, rebuilt, *_ = run_mod._chunk_jit(s, c, tmpl, p, 600,
+    s_dev, c_dev, done, _, _, rebuilt, *_ = run_mod.run_chunk(s, c, tmpl, p, 600,
                                                            bp.device_carry(), n=600)
     assert int(done) == 600 and int(rebuilt) >= 3  # the gas moved several skins
     bp2 = dem.BroadPhase(tmpl, skin=0.3 * R, verbose=False)
     c2 = bp2.build(s, p)
     s2, steps, host_rebuilds = s, 0, 0
     while steps < 600:
-        s2, c2, k, *_ = run_mod._chunk_jit(s2, c2, tmpl, p, 600 - steps, None, n=600)
+        s2, c2, k, *_ = run_mod.run_chunk(s2, c2, tmpl, p, 600 - steps, None, n=600)
         steps += int(k)
         if bool(c2.stale):
             c2 = bp2.build(s2, p, old=c2)
@@ -124,13 +124,13 @@ def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
         c = xi + centre  # orientation 0
         dist = np.stack([c[:, 0], c[:, 1], 10 * R - c[:, 0], 10 * R - c[:, 1]], 1)
         expect += int(np.sum(dist < rho[:, None]))
-    needed = int(jax.jit(contact.count_wall_candidates)(s, tmpl, box, 0.0))
+    needed = int(jax.jit(culling.count_wall_candidates)(s, tmpl, box, 0.0))
     assert needed == expect and 0 < needed < 3 * 4 * k
     # (compiled: op by op every primitive of the wall phase compiles on its own, ~30 s)
-    wall_phase = jax.jit(contact.wall_phase, static_argnums=3)
+    wall_phase = jax.jit(narrow.wall_phase, static_argnums=3)
     full = wall_phase(s, tmpl, p, 3 * 4 * k)  # room for every triple
     tight = wall_phase(s, tmpl, p, needed)  # exactly the triples within reach
-    assert int(tight.n_nodes) == needed
+    assert int(tight.nodes.n_triples) == needed
     for a, b in ((full.f_el, tight.f_el), (full.torque_i, tight.torque_i),
                  (full.delta, tight.delta), (full.energy, tight.energy)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -138,15 +138,15 @@ def test_wall_phase_evaluates_only_blocks_within_reach_and_overflows_loudly():
     assert f[0, 2, 1] > 0 and np.all(f[1] == 0)  # floor pushes grain 0 up; grain 1 free
     assert f[2, 0, 0] > 0 and f[2, 2, 1] > 0  # corner grain: left wall and floor
     # Too small a buffer: the run reports it, reallocates, and ends like a roomy run.
-    out_small = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50, wall_capacity=1,
-                        verbose=False)
+    out_small = dem.run(s, tmpl, p, n_steps=50, rest=None, chunk=50,
+                        capacities=dem.Capacities(walls=1), verbose=False)
     grown = [r for r in out_small[2].reallocations if r[0] == "walls"]
     assert grown and grown[0][1] == 1 and grown[0][2] >= int(np.ceil(1.5 * needed)) + 16
     # The roomy run starts with the grown buffer (room for every triple in reach from the
     # start; it reuses the programs compiled for it) and never reallocates.
-    out_big = dem.run(s, tmpl, p, n_steps=50, until_rest=False, chunk=50,
-                      wall_capacity=out_small[2].wall_capacity, verbose=False)
-    assert out_big[2].wall_capacity >= needed and not out_big[2].reallocations
+    out_big = dem.run(s, tmpl, p, n_steps=50, rest=None, chunk=50,
+                      capacities=dem.Capacities(walls=out_small[2].capacities.walls), verbose=False)
+    assert out_big[2].capacities.walls >= needed and not out_big[2].reallocations
     np.testing.assert_allclose(np.asarray(out_small[0].x), np.asarray(out_big[0].x),
                                rtol=0, atol=1e-15)
 
@@ -162,56 +162,57 @@ def test_automatic_buffers_of_a_gas_have_room_for_its_packing():
     g = np.arange(5)
     packed = np.stack(np.meshgrid(2.8 * R * g, 1.4 * R * g), -1).reshape(-1, 2)
     s_packed = s.replace(x=jnp.asarray(packed), orientation=jnp.zeros(25))
-    need = int(dem.BroadPhase(tmpl, skin=0.5 * R, capacity=1, verbose=False)
-               .build(s_packed, p).n_pairs_needed)
-    assert int(gas.n_pairs_needed) < need <= gas.capacity
-    assert gas.block_capacity >= contact.BLOCKS_PER_PAIR[2] * gas.capacity
-    # The node-level buffers too (`BroadPhase._gas_sizes`): every block, cover node, listed
+    need = int(dem.BroadPhase(tmpl, skin=0.5 * R, capacities=dem.Capacities(pairs=1),
+                              verbose=False).build(s_packed, p).needs.pairs)
+    assert int(gas.needs.pairs) < need <= gas.capacity
+    assert gas.capacities.blocks >= sizing.BLOCKS_PER_PAIR[2] * gas.capacity
+    # The node-level buffers too (`sizing.gas_sizes`): every block, cover node, listed
     # node, wall triple and wall node the packing needs fits the gas's buffers (each
     # growth on the way would recompile the chunk). The packing, shifted onto the floor
     # and against the left wall, touches two walls. Room at most 4 × the need: the 2D
-    # constants (contact.GAS_*) leave 1.1–1.7 × room on their calibration's rest states,
+    # constants (sizing.GAS_*) leave 1.1–1.7 × room on their calibration's rest states,
     # this small packing adds the fixed minimums (64 wall triples), and a buffer is also
     # evaluated every step, so room beyond that is cost.
     on_walls = s_packed.replace(x=s_packed.x + jnp.asarray([-0.6 * R, -1.3 * R]))
     bp_packed = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     packed = bp_packed.build(on_walls, p)
     # the gas is one at the node level (floors), the packing is not (sized from its needs)
-    assert bp._gas is not None and bp_packed._gas is None
-    reach = contact.SOFT_MARGIN * float(p.smooth_eps) + 0.5 * R  # as the build counts them
-    walls_need = int(jax.jit(contact.count_wall_candidates)(on_walls, tmpl, p.walls, reach))
-    for need, room in ((packed.n_blocks_needed, gas.block_capacity),
-                       (packed.n_cover_needed, gas.cover_capacity),
-                       (packed.n_nodes_needed, gas.node_capacity),
-                       (walls_need, gas.wall_capacity),
-                       (packed.n_wall_nodes_needed, gas.wall_node_capacity)):
+    assert bp.gas is not None and bp_packed.gas is None
+    reach = culling.SOFT_MARGIN * float(p.smooth_eps) + 0.5 * R  # as the build counts them
+    walls_need = int(jax.jit(culling.count_wall_candidates)(on_walls, tmpl, p.walls, reach))
+    for need, room in ((packed.needs.blocks, gas.capacities.blocks),
+                       (packed.needs.cover, gas.capacities.cover),
+                       (packed.needs.nodes, gas.capacities.nodes),
+                       (walls_need, gas.capacities.walls),
+                       (packed.needs.wall_nodes, gas.capacities.wall_nodes)):
         assert 0 < int(need) <= room <= 4 * int(need), (int(need), room)
-    room = int(gas.n_pairs_needed) + 3  # < the dense estimate: kept as given
-    assert dem.BroadPhase(tmpl, skin=0.5 * R, capacity=room, verbose=False).build(
-        s, p).capacity == room < gas.capacity
+    room = int(gas.needs.pairs) + 3  # < the dense estimate: kept as given
+    assert dem.BroadPhase(tmpl, skin=0.5 * R, capacities=dem.Capacities(pairs=room),
+                          verbose=False).build(s, p).capacity == room < gas.capacity
 
 
 def test_automatic_buffers_grow_together_and_by_the_measured_node_density():
     s, tmpl, p = _gas()
     bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     c = bp.build(s, p)
-    ncap, bcap, wcap = c.node_capacity, c.block_capacity, c.wall_capacity
+    ncap, bcap, wcap = c.capacities.nodes, c.capacities.blocks, c.capacities.walls
     # Nodes overflow at 2 nodes per block in reach: the node buffer becomes that density ×
     # the block buffer; the wall buffer, filled over 3/4, grows in the same reallocation;
     # the block buffer (half full) is kept.
-    assert not bp.grow(ncap, bcap // 2, wcap)  # nothing overflows: nothing grows
-    assert bp.grow(ncap + 1, bcap // 2, int(0.8 * wcap) + 1)
-    assert bp.block_capacity == bcap
-    assert bp.node_capacity == max(int(np.ceil(1.5 * (ncap + 1))) + 64,
+    assert not bp.grow({"nodes": ncap, "blocks": bcap // 2, "walls": wcap})  # nothing overflows
+    assert bp.grow({"nodes": ncap + 1, "blocks": bcap // 2, "walls": int(0.8 * wcap) + 1})
+    assert bp.capacities.blocks == bcap
+    assert bp.capacities.nodes == max(int(np.ceil(1.5 * (ncap + 1))) + 64,
                                    int(np.ceil((ncap + 1) / (bcap // 2) * bcap)))
-    assert bp.wall_capacity == max(int(np.ceil(1.5 * (int(0.8 * wcap) + 1))) + 16, 2 * wcap)
+    assert bp.capacities.walls == max(int(np.ceil(1.5 * (int(0.8 * wcap) + 1))) + 16, 2 * wcap)
     assert [r[0] for r in bp.reallocations] == ["nodes", "walls"]
     # User-given sizes grow only when they overflow, to 1.5 × the need.
-    user = dem.BroadPhase(tmpl, skin=0.5 * R, node_capacity=100, block_capacity=50,
-                          wall_capacity=40, verbose=False)
+    user = dem.BroadPhase(tmpl, skin=0.5 * R,
+                          capacities=dem.Capacities(nodes=100, blocks=50, walls=40),
+                          verbose=False)
     user.build(s, p)
-    assert user.grow(101, 49, 39)
-    assert (user.node_capacity, user.block_capacity, user.wall_capacity) == (
+    assert user.grow({"nodes": 101, "blocks": 49, "walls": 39})
+    assert (user.capacities.nodes, user.capacities.blocks, user.capacities.walls) == (
         int(np.ceil(1.5 * 101)) + 64, 50, 40)
 
 
@@ -231,10 +232,10 @@ def test_host_sized_list_equals_jax_md_allocate(dim, periodic):
     p = dem.make_params(dim, dt=1e-5, k_n=1e6,
                         period=(length,) + (None,) * (dim - 1) if periodic else None)
     bp = dem.BroadPhase(tmpl, skin=0.2 * R, verbose=False)
-    bp._set_period(p, dim)
-    bp._allocate(x)  # the cell box and jax-md's functions
-    ours = bp._sized_list(x, 2, 0.0, {})
-    ref = bp._fns.allocate(bp._cell_pos(x), extra_capacity=2)
+    bp.set_period(p, dim)
+    bp.allocate(x)  # the cell box and jax-md's functions
+    ours = bp.sized_list(x, 2, 0.0, {})
+    ref = bp.jax_md_allocate(x, extra_capacity=2)
     assert not bool(ours.did_buffer_overflow) and not bool(ref.did_buffer_overflow)
     assert ours.cell_list_capacity == ref.cell_list_capacity
     assert ours.max_occupancy == ref.max_occupancy
@@ -252,15 +253,15 @@ def test_unbuilt_lists_reuse_their_traced_shapes_exactly():
     bp = dem.BroadPhase(tmpl, skin=0.5 * R, verbose=False)
     c = bp.build(s, p)
     s2 = s.replace(x=s.x + 0.1 * R)  # other values, same signature
-    kw = dict(block_capacity=c.block_capacity, cover_capacity=c.cover_capacity,
-              node_capacity=c.node_capacity)
+    kw = dict(block_capacity=c.capacities.blocks, cover_capacity=c.capacities.cover,
+              node_capacity=c.capacities.nodes)
     args = lambda st: (st, c.pairs, tmpl, 0.0, None)
-    contact._UNBUILT_SHAPES.clear()
-    a = contact._unbuilt(contact.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
-    assert len(contact._UNBUILT_SHAPES) == 1
-    b = contact._unbuilt(contact.fresh_node_list, *args(s2), skin=0.2 * R, lip=2.0, **kw)
-    assert len(contact._UNBUILT_SHAPES) == 1  # reused
-    ref = jax.eval_shape(lambda st: contact.fresh_node_list(*args(st), skin=0.2 * R, lip=2.0,
+    culling.UNBUILT_SHAPES.clear()
+    a = culling.unbuilt(culling.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
+    assert len(culling.UNBUILT_SHAPES) == 1
+    b = culling.unbuilt(culling.fresh_node_list, *args(s2), skin=0.2 * R, lip=2.0, **kw)
+    assert len(culling.UNBUILT_SHAPES) == 1  # reused
+    ref = jax.eval_shape(lambda st: culling.fresh_node_list(*args(st), skin=0.2 * R, lip=2.0,
                                                             **kw), s2)
     assert jax.tree.structure(b) == jax.tree.structure(ref)
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(ref)):
@@ -270,5 +271,5 @@ def test_unbuilt_lists_reuse_their_traced_shapes_exactly():
     assert float(a.lip) == 1.0 and float(b.lip) == 2.0
     assert not bool(b.valid) and int(b.count) == 0
     kw["node_capacity"] += 8
-    d = contact._unbuilt(contact.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
-    assert len(contact._UNBUILT_SHAPES) == 2 and d.slot.shape[0] == b.slot.shape[0] + 8
+    d = culling.unbuilt(culling.fresh_node_list, *args(s), skin=0.1 * R, lip=1.0, **kw)
+    assert len(culling.UNBUILT_SHAPES) == 2 and d.slot.shape[0] == b.slot.shape[0] + 8

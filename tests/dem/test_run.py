@@ -76,7 +76,8 @@ def test_pile_reaches_rest(settled):
 def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     s0, tmpl, p, (s_ref, _, info_ref) = settled
     before = run_mod.TRACE_COUNT["chunk"]
-    bp = dem.BroadPhase(tmpl, skin=0.2 * R, capacity=1, node_capacity=4, verbose=False)
+    bp = dem.BroadPhase(tmpl, skin=0.2 * R, capacities=dem.Capacities(pairs=1, nodes=4),
+                        verbose=False)
     host_lists = {"nodes": 0, "walls": 0}  # host-side list builds (each a program to compile)
 
     def counted(kind, fn):
@@ -101,16 +102,14 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     assert 2 <= traces <= 1 + len(info.reallocations)
     # The recovered run is the same computation as one that never overflowed
     # (deterministic reductions; the overflowed chunk is redone from its start state).
-    if (info.capacity, info.node_capacity, info.block_capacity) == (
-            info_ref.capacity, info_ref.node_capacity, info_ref.block_capacity):
+    if (info.capacities.pairs, info.capacities.nodes, info.capacities.blocks) == (
+            info_ref.capacities.pairs, info_ref.capacities.nodes, info_ref.capacities.blocks):
         np.testing.assert_allclose(np.asarray(s1.x), np.asarray(s_ref.x), atol=1e-12)
     assert info.reached_rest
     # Same capacities again: no new compilation.
     mid = run_mod.TRACE_COUNT["chunk"]
-    again = dict(chunk=1000, n_steps=2000, until_rest=False, capacity=info.capacity,
-                 node_capacity=info.node_capacity, block_capacity=info.block_capacity,
-                 wall_capacity=info.wall_capacity, cover_capacity=info.cover_capacity,
-                 wall_node_capacity=info.wall_node_capacity or None, verbose=False)
+    again = dict(chunk=1000, n_steps=2000, rest=None, verbose=False,
+                 capacities=info.capacities.replace(wall_nodes=info.capacities.wall_nodes or None))
     s_again = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] == mid
     # Every growth compiles new shapes, and on the CPU each program holds ~1,000 memory
@@ -118,11 +117,11 @@ def test_overflow_recovers_and_compiles_once_per_capacity(settled, monkeypatch):
     # buffers ~40 times died at the kernel's map limit). With the bound at 1 the cached
     # programs (one per capacity above) are dropped: the same run compiles once more,
     # keeps at most 2 programs and computes exactly the same thing.
-    assert run_mod._chunk_jit._cache_size() > 1
+    assert run_mod.run_chunk._cache_size() > 1
     monkeypatch.setattr(run_mod, "MAX_CACHED_PROGRAMS", 1)
     s_bounded = dem.run(s0, tmpl, p, **again)[0]
     assert run_mod.TRACE_COUNT["chunk"] > mid  # dropped, so compiled again
-    assert run_mod._chunk_jit._cache_size() <= 2
+    assert run_mod.run_chunk._cache_size() <= 2
     np.testing.assert_array_equal(np.asarray(s_bounded.x), np.asarray(s_again.x))
 
 
@@ -132,7 +131,7 @@ def test_removal_without_recompiling(settled):
     s2 = dem.remove(s, [top])
     # Warm-up with the settled pile's shapes (an earlier test may have evicted them).
     dem.run(s, tmpl, p, contacts=c, broad_phase=info.broad_phase, chunk=1000, n_steps=1000,
-            until_rest=False, verbose=False)
+            rest=None, verbose=False)
     before = run_mod.TRACE_COUNT["chunk"]
     s3, c3, info3 = dem.run(s2, tmpl, p, contacts=c, broad_phase=info.broad_phase, chunk=1000,
                             max_steps=20000, verbose=False)
@@ -152,7 +151,7 @@ def test_nan_stops_the_run_with_the_grain_index():
     s, tmpl, p = _pile()
     s = s.replace(f_ext=s.f_ext.at[4, 0].set(1e307))
     with pytest.raises(FloatingPointError, match="grain 4"):
-        dem.run(s, tmpl, p, chunk=200, n_steps=400, until_rest=False, verbose=False)
+        dem.run(s, tmpl, p, chunk=200, n_steps=400, rest=None, verbose=False)
 
 
 def test_bad_inputs():
@@ -163,8 +162,8 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="exceeds the critical time step"):
         dem.run(s, tmpl, p.replace(dt=jnp.asarray(1.0)), n_steps=1, verbose=False)
     with pytest.warns(RuntimeWarning, match="critical time step"):
-        dem.run_mod_check = run_mod.check_inputs(s, tmpl, p.replace(dt=jnp.asarray(1.0)),
-                                                 allow_unstable_dt=True)
+        run_mod.check_inputs(s, tmpl, p.replace(dt=jnp.asarray(1.0)),
+                             dem.Checks(allow_unstable_dt=True))
     with pytest.raises(ValueError, match="mixed dimension"):
         stack([disk(R), sphere(R)])
     with pytest.raises(ValueError, match="templates are 2-D"):

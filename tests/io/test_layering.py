@@ -38,10 +38,7 @@ def test_io_imports_no_higher_floor():
     assert {p.name for p in files} == {"__init__.py", "config.py", "results.py", "sources.py", "vtk.py"}
     bad = []
     for p in files:
-        # io/__init__.py's module __getattr__ is the one transitional forward of
-        # `granjax.io.run_config` to granjax.jobs (until tests/packing imports it from there)
-        skip = "__getattr__" if p.name == "__init__.py" else None
-        for line, mod in _imports(ast.parse(p.read_text()), skip):
+        for line, mod in _imports(ast.parse(p.read_text())):
             if mod.startswith(HIGHER) or "import_module" in mod:
                 bad.append(f"{p.name}:{line}: {mod}")
     assert not bad, bad

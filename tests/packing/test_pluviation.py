@@ -57,15 +57,15 @@ def resumable():
     uninterrupted 900-step run and its checkpoints, and the checkpoints of a run stopped at
     600 steps. The resume tests below share them (and so the compiled programs of these
     shapes)."""
-    from granjax.packing import job as J
+    from granjax.jobs import packing as J
 
     cfg = J.PackingConfig(
         shapes=(J.PackingShape("disk", {"radius": 0.8, "n_nodes": 32}, 6),
                 J.PackingShape("ellipse", {"a": 1.0, "b": 0.6, "n_nodes": 32}, 6)),
-        setup=J.SetupConfig(box_height=None, box_width=16.0, per_row=5, spacing=3.0, speed=5.0,
-                            max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8))
-    tpl = J._templates(cfg, "")
-    setup = J._setup(cfg, tpl.dim)
+        setup=Pluviation(box_height=None, box_width=16.0, per_row=5, spacing=3.0, speed=5.0,
+                         max_steps=900, checkpoint_every=300, chunk=100, k_n=1e8))
+    tpl = J.build_templates(cfg)
+    setup = J.setup_for(cfg, tpl.dim)
     full_saved: list[PluviationCheckpoint] = []
     full = pluviate(tpl, [6, 6], seed=1, setup=setup, on_checkpoint=full_saved.append)
     saved: list[PluviationCheckpoint] = []
@@ -108,7 +108,8 @@ def test_resume_from_checkpoint_equals_uninterrupted_run(resumable):
 
 @pytest.mark.slow
 def test_small_packing_settles_and_measures(tmp_path):
-    from granjax.io import load_run, run_config
+    from granjax.io import load_run
+    from granjax.jobs import run_config
 
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(
@@ -194,13 +195,13 @@ def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path, resumable):
     # The packing job's on-disk checkpoint (npz of the pytree leaves, including the
     # empty bond slot and the static capacities) must resume bit-identically.
     from granjax.io.results import RunFolder
-    from granjax.packing import job as J
+    from granjax.jobs import packing as J
 
     cfg, tpl, setup, (full, _), saved = resumable
     run = RunFolder(tmp_path)
     run.checkpoint_dir.mkdir(parents=True)
-    J._save_checkpoint(run, 0, saved[0])  # the one at 300 steps
-    ck = J._load_checkpoint(run, 0, J._like(tpl, cfg, setup))
+    J.save_seed_checkpoint(run, 0, saved[0])  # the one at 300 steps
+    ck = J.load_seed_checkpoint(run, 0, J.checkpoint_template(tpl, cfg, setup))
     assert int(ck.steps) == 300 and ck.capacities == saved[0].capacities
     # the file holds the checkpoint exactly (no rounding, no dropped history)
     _assert_same_state((ck.state, ck.contacts), (saved[0].state, saved[0].contacts))
