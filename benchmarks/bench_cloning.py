@@ -36,7 +36,7 @@ import numpy as np
 from benchmarks import common
 from granjax.cloning import GAParams, clone_2d, clone_library, clone_stream
 from granjax.cloning.cost import population_cost_fn
-from granjax.cloning.ga2d import _CALL_SIZES, initial_control_points, polar_to_xy
+from granjax.cloning.ga2d import CALL_SIZES, initial_control_points, polar_to_xy
 
 
 def grid_targets(n: int, seed: int = 0) -> list[tuple[float, float, float]]:
@@ -53,7 +53,7 @@ def bench_cost(repeats: int):
     rng = np.random.default_rng(1)
     base = initial_control_points(0.6, 8, 300.0)
     rows = []
-    for size in _CALL_SIZES:
+    for size in CALL_SIZES:
         pol = base[None] + np.stack([rng.normal(0, 1, (size, 8)), rng.normal(0, 0.05, (size, 8))], -1)
         xy = jnp.asarray(polar_to_xy(pol), jnp.float32)
         tgt = jnp.asarray(np.tile([0.5, 0.9, 0.6], (size, 1)), jnp.float32)

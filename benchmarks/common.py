@@ -18,7 +18,7 @@ sub-process (float32 and float64 cannot share a JAX process: ``jax_enable_x64`` 
 process-wide).
 
 granjax is imported first: its import sets XLA's CPU flags, which must happen before JAX
-starts a backend (`granjax._xla`).
+starts a backend (`granjax.xla_defaults`).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
-import granjax  # noqa: F401  (before any JAX backend starts: granjax._xla)
+import granjax  # noqa: F401  (before any JAX backend starts: granjax.xla_defaults)
 import jax
 
 

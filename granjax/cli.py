@@ -1,5 +1,5 @@
 """Command line: ``granjax run [CONFIG] [--out DIR] [--set key=value ...]``, ``granjax list``,
-``granjax defaults JOB`` (SPEC X2); the jobs are those of `granjax.jobs`.
+``granjax defaults JOB`` (capabilities X2); the jobs are those of `granjax.jobs`.
 
 ``granjax run`` with no config runs ``configs/quickstart.yaml``: the file named
 by ``$GRANJAX_QUICKSTART`` if set, else ``configs/quickstart.yaml`` under the
@@ -12,7 +12,7 @@ checkpoint stays for ``granjax run --resume RUN_DIR``).
 
 ``granjax run`` keeps compiled programs in a cache folder on disk and loads them in later
 runs (``~/.cache/granjax/jax``; ``GRANJAX_COMPILE_CACHE=0`` turns it off, another value
-moves it: `granjax._cache`). The run record's ``device.compile_cache`` names the folder.
+moves it: `granjax.compile_cache`). The run record's ``device.compile_cache`` names the folder.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.resume and args.config:
             raise ConfigError("give either CONFIG or --resume RUN_DIR, not both")
-        # compiled programs kept on disk for the next run (granjax._cache; before any compile)
+        # compiled programs kept on disk for the next run (granjax.compile_cache; before any compile)
         try:
             enable_compile_cache()
         except ValueError as err:  # a malformed GRANJAX_COMPILE_CACHE_MIN_S

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-import granjax  # noqa: F401  (XLA's CPU defaults: set before any backend starts, granjax._xla)
+import granjax  # noqa: F401  (XLA's CPU defaults: set before any backend starts, granjax.xla_defaults)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -32,7 +32,7 @@ _CACHE = os.environ.get("GRANJAX_TEST_JAX_CACHE",
                         os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                      ".pytest_cache", "jax"))
 # `granjax run` in a child process (tests of the command line, notebooks) uses the same
-# folder, or none: never the user's own ~/.cache/granjax (granjax._cache)
+# folder, or none: never the user's own ~/.cache/granjax (granjax.compile_cache)
 os.environ["GRANJAX_COMPILE_CACHE"] = _CACHE or "0"
 if _CACHE:
     jax.config.update("jax_compilation_cache_dir", _CACHE)

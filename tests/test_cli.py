@@ -1,4 +1,4 @@
-"""`granjax` command line and job runner (SPEC X1–X3): default config, --set, errors,
+"""`granjax` command line and job runner (capabilities X1–X3): default config, --set, errors,
 run records, Ctrl-C / SIGTERM marking, and resume == uninterrupted."""
 
 import json
@@ -111,7 +111,7 @@ def _cache_entries(folder):
 
 
 def test_compile_cache_is_filled_by_one_run_and_used_by_the_next(tmp_path):
-    """`granjax run` keeps its compiled programs on disk (granjax._cache): a second process
+    """`granjax run` keeps its compiled programs on disk (granjax.compile_cache): a second process
     running the same config compiles nothing (JAX logs a cache hit for every program and
     no miss; the folder's entries are unchanged) and writes the same results."""
     cfg = tmp_path / "tiny.yaml"
@@ -142,21 +142,21 @@ def test_compile_cache_is_filled_by_one_run_and_used_by_the_next(tmp_path):
 
 
 def test_compile_cache_settings(tmp_path, monkeypatch, capsys):
-    from granjax import _cache
+    from granjax import compile_cache
 
-    monkeypatch.delenv(_cache.ENV, raising=False)
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert _cache.default_path() == str(tmp_path / "xdg" / "granjax" / "jax")
+    assert compile_cache.default_path() == str(tmp_path / "xdg" / "granjax" / "jax")
     for off in ("0", "off", "", " False "):
-        monkeypatch.setenv(_cache.ENV, off)
-        assert _cache.default_path() is None
-    monkeypatch.setenv(_cache.ENV, "~/somewhere")
-    assert _cache.default_path() == os.path.join(os.path.expanduser("~"), "somewhere")
+        monkeypatch.setenv(compile_cache.ENV, off)
+        assert compile_cache.default_path() is None
+    monkeypatch.setenv(compile_cache.ENV, "~/somewhere")
+    assert compile_cache.default_path() == os.path.join(os.path.expanduser("~"), "somewhere")
     # a folder configured before (here: the test session's) is kept as it is
     import jax
-    assert _cache.enable_compile_cache(tmp_path / "other") == jax.config.jax_compilation_cache_dir
+    assert compile_cache.enable_compile_cache(tmp_path / "other") == jax.config.jax_compilation_cache_dir
     # a malformed threshold is a config error naming the variable (exit 2, nothing run)
-    monkeypatch.setenv(_cache.MIN_ENV, "soon")
+    monkeypatch.setenv(compile_cache.MIN_ENV, "soon")
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(TINY)
     assert main(["run", str(cfg), "--out", str(tmp_path / "runs"), "--quiet"]) == 2

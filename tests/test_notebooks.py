@@ -1,4 +1,4 @@
-"""The notebooks in notebooks/ run end to end with the public API (SPEC X5)."""
+"""The notebooks in notebooks/ run end to end with the public API (capabilities X5)."""
 
 import gc
 import os

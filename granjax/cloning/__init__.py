@@ -1,4 +1,4 @@
-"""Granular cloning: grains with target morphology by genetic algorithms (§5.1, SPEC C1–C2)."""
+"""Granular cloning: grains with target morphology by genetic algorithms (§5.1, capabilities C1–C2)."""
 
 from granjax.cloning.ga2d import (CloneResult, GAParams, clone_2d, clone_batch, clone_stream,
                                  initial_control_points)

@@ -115,8 +115,9 @@ class CloneResult:
         }
 
 
-def _ensure_creator():
-    # DEAP's creator registers classes globally; create them once per process.
+def ensure_creator():
+    """DEAP's fitness and individual classes (its creator registers classes globally:
+    created once per process)."""
     if not hasattr(creator, "GranjaxFitnessMin"):
         creator.create("GranjaxFitnessMin", base.Fitness, weights=(-1.0,))
     if not hasattr(creator, "GranjaxGrain"):
@@ -143,7 +144,9 @@ def polar_to_xy(polar: np.ndarray) -> np.ndarray:
     return np.stack([r * np.cos(th), r * np.sin(th)], axis=-1)
 
 
-def _mutate(ind, rng: random.Random, params: GAParams):
+def mutate(ind, rng: random.Random, params: GAParams):
+    """§5.1 mutation, in place: each control point moves with probability ``p_point`` by
+    Gaussian steps (σ_r, σ_θ); radii are reflected at 0."""
     for i in range(len(ind)):
         if rng.random() < params.p_point:
             r, th = ind[i]
@@ -151,7 +154,9 @@ def _mutate(ind, rng: random.Random, params: GAParams):
     return (ind,)
 
 
-def _crossover(ind1, ind2, rng: random.Random, params: GAParams):
+def crossover(ind1, ind2, rng: random.Random, params: GAParams):
+    """§5.1 mating, in place: each position's control points are swapped between the two
+    parents with probability ``p_swap``."""
     for i in range(len(ind1)):
         if rng.random() < params.p_swap:
             ind1[i], ind2[i] = ind2[i], ind1[i]
@@ -180,12 +185,12 @@ def _pairwise_tournament(population, rng: random.Random):
 
 #: Individuals per cost call: a batch is cut into calls of the largest size
 #: it fills, the rest padded up to the smallest, so a whole sweep (whose
-#: batch shrinks as GAs finish) compiles at most len(_CALL_SIZES) shapes
+#: batch shrinks as GAs finish) compiles at most len(CALL_SIZES) shapes
 #: instead of one per batch size, and pads fewer than 64 individuals.
-_CALL_SIZES = (64, 128)
+CALL_SIZES = (64, 128)
 
 
-def _evaluate(fn, populations, targets):
+def evaluate_population(fn, populations, targets):
     """Cost of several lists of individuals in vectorised calls of a few fixed sizes.
 
     ``populations``: list of K lists of individuals (equal control-point
@@ -206,7 +211,7 @@ def _evaluate(fn, populations, targets):
         # The largest call size that the remainder fills, else the smallest
         # one that holds it: padding stays below the smallest size.
         left = total - o
-        size = max([c for c in _CALL_SIZES if c <= left], default=_CALL_SIZES[0])
+        size = max([c for c in CALL_SIZES if c <= left], default=CALL_SIZES[0])
         n = min(left, size)
         idx = np.minimum(np.arange(o, o + size), total - 1)  # pad with the last individual
         calls.append((n, fn(xy[idx], tgt[idx])))
@@ -219,7 +224,7 @@ def _evaluate(fn, populations, targets):
         ind.terms = {k: v[i] for k, v in terms.items()}
 
 
-class _Run:
+class GARun:
     """The state of one GA (one target), advanced in lockstep with others."""
 
     def __init__(self, index, target, start_polar, params: GAParams, rng: random.Random,
@@ -230,8 +235,8 @@ class _Run:
         self.rng = rng
         self.history = history
         self.toolbox = base.Toolbox()
-        self.toolbox.register("mutate", _mutate, rng=rng, params=params)
-        self.toolbox.register("mate", _crossover, rng=rng, params=params)
+        self.toolbox.register("mutate", mutate, rng=rng, params=params)
+        self.toolbox.register("mate", crossover, rng=rng, params=params)
         self.pop = [creator.GranjaxGrain([list(p) for p in start_polar])
                     for _ in range(params.population)]
         self.best = None
@@ -293,7 +298,7 @@ class _Run:
 def _run_stream(runs, fn_of, pool: int, on_done, stop=None):
     """Advance up to ``pool`` GAs a generation at a time, one cost call per generation.
 
-    ``runs`` is an iterator of `_Run`; a finished GA is handed to
+    ``runs`` is an iterator of `GARun`; a finished GA is handed to
     ``on_done(run)``, which may return a follow-up run (the refinement
     stage) that joins the pool; the pool is refilled from ``runs``, so the
     cost calls stay full while GAs finish. ``fn_of(params)`` gives the cost
@@ -303,7 +308,7 @@ def _run_stream(runs, fn_of, pool: int, on_done, stop=None):
     dropped (a rerun with the same seed repeats them exactly).
     """
     runs = iter(runs)
-    active: list[_Run] = []
+    active: list[GARun] = []
     while stop is None or not stop():
         while len(active) < pool:
             nxt = next(runs, None)
@@ -318,7 +323,7 @@ def _run_stream(runs, fn_of, pool: int, on_done, stop=None):
         # One group per control-point count (the refinement stage has more).
         for n in sorted({r.n_points for r in active}):
             group = [i for i, r in enumerate(active) if r.n_points == n]
-            _evaluate(fn_of(active[group[0]].params), [todo[i] for i in group],
+            evaluate_population(fn_of(active[group[0]].params), [todo[i] for i in group],
                       [active[i].target for i in group])
         dt = time.perf_counter() - t0
         work = np.asarray([len(t) for t in todo], dtype=np.float64)
@@ -348,7 +353,7 @@ def clone_2d(target, *, key: int | Any, **ga_params) -> CloneResult:
     Returns a `CloneResult`; a target the GA cannot reach within
     ``max_generations`` ends with ``success=False`` (never an exception).
     """
-    return clone_batch([target], seeds=[_seed_of(key)], **ga_params)[0]
+    return clone_batch([target], seeds=[seed_of(key)], **ga_params)[0]
 
 
 def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
@@ -369,7 +374,8 @@ def clone_batch(targets, *, seeds, **ga_params) -> list[CloneResult]:
     return [out[k] for k in range(len(targets))]
 
 
-def _check_targets(targets, seeds):
+def check_targets(targets, seeds):
+    """Validated (targets as (R, C, A) float tuples, seeds as ints), one seed per target."""
     targets = [tuple(float(t) for t in tgt) for tgt in targets]
     seeds = [int(s) for s in seeds]
     if len(seeds) != len(targets):
@@ -391,11 +397,11 @@ def clone_stream(targets, *, seeds, pool: int = 64, on_result=None, stop=None, *
     finished are not reported.
     """
     params = GAParams(**ga_params)
-    targets, seeds = _check_targets(targets, seeds)
-    _clone_items(zip(range(len(targets)), targets, seeds), params, pool, on_result, stop)
+    targets, seeds = check_targets(targets, seeds)
+    clone_items(zip(range(len(targets)), targets, seeds), params, pool, on_result, stop)
 
 
-def _clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
+def clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
     """`clone_stream` over an iterator of (k, target, seed), read lazily.
 
     The iterator is advanced only when the pool has room, so a worker
@@ -404,7 +410,7 @@ def _clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
     """
     if pool < 1:
         raise ValueError(f"clone_stream: pool = {pool}, expected >= 1")
-    _ensure_creator()
+    ensure_creator()
     fine = None
     if params.refine_points:
         fine = dataclasses.replace(params, n_points=params.refine_points, refine_points=0,
@@ -415,19 +421,19 @@ def _clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
 
     def starts():
         for k, tgt, seed in items:
-            r = _Run(k, tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
+            r = GARun(k, tgt, initial_control_points(tgt[2], params.n_points, params.area), params,
                      random.Random(seed), [])
             r.key = (tuple(tgt), int(seed))
             yield r
 
-    def done(r: _Run):
+    def done(r: GARun):
         if fine is not None and r.params is params and r.converged:
             dense = _resample(r.best.terms["samples"], params.refine_points)
             polar = np.stack([np.linalg.norm(dense, axis=1),
                               np.unwrap(np.arctan2(dense[:, 1], dense[:, 0]))], 1)
             # The refined stage starts over with its own tolerance check, so
             # the coarse stage's final cost is dropped from its history.
-            r2 = _Run(r.index, r.target, polar, fine, r.rng, r.history,
+            r2 = GARun(r.index, r.target, polar, fine, r.rng, r.history,
                       generations_before=r.generations, wall=r.wall)
             r2.evaluations = r.evaluations
             r2.key = r.key
@@ -439,7 +445,7 @@ def _clone_items(items, params: GAParams, pool: int, on_result, stop) -> None:
     _run_stream(starts(), fn_of, pool, done, stop)
 
 
-def _result(r: _Run, target, seed, params: GAParams) -> CloneResult:
+def _result(r: GARun, target, seed, params: GAParams) -> CloneResult:
     t = r.best.terms
     penalties = float(t["n_sharp"]) + float(t["self_intersecting"]) + float(t["bottleneck"])
     return CloneResult(
@@ -460,7 +466,8 @@ def _resample(outline: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.interp(t, s, closed[:, k]) for k in range(2)], axis=1)
 
 
-def _seed_of(key) -> int:
+def seed_of(key) -> int:
+    """An integer seed from an int or a JAX PRNG key."""
     if isinstance(key, (int, np.integer)):
         return int(key)
     import jax

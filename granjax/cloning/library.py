@@ -146,11 +146,11 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not (isinstance(workers, (int, np.integer)) and workers >= 1):
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-    from granjax.cloning.ga2d import _check_targets, _seed_of, clone_stream
+    from granjax.cloning.ga2d import check_targets, seed_of, clone_stream
 
     targets = [tuple(float(v) for v in t) for t in targets]
-    _check_targets(targets, range(len(targets)))
-    base_seed = _seed_of(key)
+    check_targets(targets, range(len(targets)))
+    base_seed = seed_of(key)
     ga_params = dict(ga_params or {})
     provenance = {
         "granjax": granjax.__version__, "base_seed": base_seed,
@@ -198,7 +198,7 @@ def clone_library(targets: Iterable, *, key, path=None, ga_params: dict | None =
     stop = (lambda: time.perf_counter() > t_end) if time_budget_s else None
     if todo and workers > 1:
         try:
-            _clone_in_workers([(k, targets[k], base_seed + k) for k in todo], ga_params, batch_size,
+            clone_in_workers([(k, targets[k], base_seed + k) for k in todo], ga_params, batch_size,
                               int(workers), finished,
                               time.time() + time_budget_s if time_budget_s else None)
         except BaseException:
@@ -232,7 +232,7 @@ def _worker(tasks, results, ga_params: dict, pool: int, deadline, x64: bool):
         import jax
 
         jax.config.update("jax_enable_x64", x64)  # the parent's precision
-        from granjax.cloning.ga2d import GAParams, _clone_items
+        from granjax.cloning.ga2d import GAParams, clone_items
 
         params = GAParams(**ga_params)
 
@@ -243,13 +243,13 @@ def _worker(tasks, results, ga_params: dict, pool: int, deadline, x64: bool):
                 yield item
 
         stop = (lambda: time.time() > deadline) if deadline is not None else None
-        _clone_items(items(), params, pool, lambda k, res: results.put(("result", k, res)), stop)
+        clone_items(items(), params, pool, lambda k, res: results.put(("result", k, res)), stop)
         results.put(("done", None, None))
     except BaseException:
         results.put(("error", None, traceback.format_exc()))
 
 
-def _clone_in_workers(items, ga_params: dict, pool: int, workers: int, on_result, deadline):
+def clone_in_workers(items, ga_params: dict, pool: int, workers: int, on_result, deadline):
     """Clone ``items`` [(k, target, seed)] in ``workers`` spawned processes.
 
     Calls ``on_result(k, CloneResult)`` in this process as clones arrive.

@@ -1,4 +1,4 @@
-"""LS-DEM engine for level-set grains in 2D and 3D, one code path (SPEC D1–D8, D10).
+"""LS-DEM engine for level-set grains in 2D and 3D, one code path (capabilities D1–D8, D10).
 
 Public API: `State`, `Params` (`make_params`), `init_state`, `step`, `run` (with its
 options `Rest`, `Checks`, `Capacities` and its outcome `RunInfo` / `RunStatus`), `remove`,

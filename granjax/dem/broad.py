@@ -1,5 +1,5 @@
 """Broad phase: candidate grain pairs from jax-md's neighbour list, pruned and compacted into a
-sorted, fixed-capacity `Contacts` list (SPEC D1).
+sorted, fixed-capacity `Contacts` list (capabilities D1).
 
 jax-md's ``partition.neighbor_list`` (OrderedSparse, cell list, free space or the minimum
 image on periodic axes) over the grain centroids with cutoff 2·max culling radius + skin
@@ -24,7 +24,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from granjax.dem import _jaxmd, sizing
+from granjax.dem import jaxmd_modules, sizing
 from granjax.dem import periodic as periodic_mod
 from granjax.dem import walls as walls_mod
 from granjax.dem.contacts import Capacities, Contacts, Needs, carry_history
@@ -72,7 +72,7 @@ def neighbor_fns(box: tuple, cutoff: float, x64: bool, period: tuple | None = No
     runs. The dict holds the cell-list functions of each cell capacity (see
     `BroadPhase.allocate`). The metric is free space, or the minimum image on the periodic
     axes of ``period`` (whose cell-box side is then the period itself)."""
-    partition = _jaxmd.module("partition")
+    partition = jaxmd_modules.module("partition")
 
     displacement = periodic_mod.displacement_fn(period)
     fns = partition.neighbor_list(displacement, jnp.asarray(box), cutoff, dr_threshold=0.0,
@@ -239,7 +239,7 @@ class BroadPhase:
         otherwise)."""
         from scipy.spatial import cKDTree
 
-        partition = _jaxmd.module("partition")
+        partition = jaxmd_modules.module("partition")
 
         cell_pos = self.cell_pos(x)
         pos = np.asarray(cell_pos, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Rotation helpers and the time integrator pieces (SPEC D3).
+"""Rotation helpers and the time integrator pieces (capabilities D3).
 
 Orientation: 2D an angle θ [rad]; 3D a unit quaternion q = (w, x, y, z) mapping
 body to world, x_world = x_c + R(q) x_body. Angular velocity: 2D the scalar

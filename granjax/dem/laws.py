@@ -1,6 +1,6 @@
 """Contact force laws: node traction, restitution → damping map, tangential spring.
 
-Normal law (SPEC D2; Kawamoto et al. 2016 with the per-node quadrature fix)
+Normal law (capabilities D2; Kawamoto et al. 2016 with the per-node quadrature fix)
 --------------------------------------------------------------------------
 ``law="node"`` (default): every penetrating node carries a traction
 t = k_n·pen^α (α = ``hertz_exponent``, 1 = linear) times its quadrature weight w

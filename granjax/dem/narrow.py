@@ -1,5 +1,5 @@
 """Narrow phase and wall phase: the elastic normal contact of every listed grain pair and every
-grain–wall pair (SPEC D1–D2), from the nodes of the node lists (`granjax.dem.culling`).
+grain–wall pair (capabilities D1–D2), from the nodes of the node lists (`granjax.dem.culling`).
 
 For every listed node of a pair direction the query grain's node is mapped into the host's
 body frame and looked up in Φ_host (`granjax.dem.lookup`); a node with Φ < 0 penetrates by
@@ -138,7 +138,7 @@ def _node_list(state, contacts: Contacts, templates, params, margin, pshift, one
 
 
 def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
-    """Elastic normal contact of every candidate pair (node or point law; SPEC D1–D2).
+    """Elastic normal contact of every candidate pair (node or point law; capabilities D1–D2).
 
     The nodes evaluated are those of ``contacts.nodes`` (a `NodeList` culled with an extra
     margin, its skin, and reused while no grain has moved far; rebuilt here when it is

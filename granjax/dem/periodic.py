@@ -29,7 +29,7 @@ import math
 import numpy as np
 import jax.numpy as jnp
 
-from granjax.dem import _jaxmd
+from granjax.dem import jaxmd_modules
 from granjax.dem import walls as walls_mod
 
 
@@ -162,7 +162,7 @@ def to_cell(x, lo, period):
 
 def displacement_fn(period):
     """jax-md displacement: minimum image on the periodic axes, free space elsewhere."""
-    space = _jaxmd.module("space")
+    space = jaxmd_modules.module("space")
 
     if period is None:
         return space.free()[0]

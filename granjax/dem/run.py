@@ -10,7 +10,7 @@ time (`run_chunk`), and between chunks
   do it itself (inside the chunk the remaining steps are skipped as soon as the list goes
   stale and cannot be rebuilt, so no step ever runs on a stale list);
 * raises `FloatingPointError` naming the first grain with a NaN/Inf;
-* checks rest (SPEC D6, `Rest`): kinetic energy below ``ke_threshold`` (default
+* checks rest (capabilities D6, `Rest`): kinetic energy below ``ke_threshold`` (default
   1e-4 · N · m̄ · |g| · R̄, YADE's ratio) and the unbalanced-force ratio
   mean_i|ΣF_i| / mean_c|F_c| below ``unbalanced_threshold`` (Tu & Andrade 2008), at
   ``checks`` consecutive checks. Both come from the chunk's last step: its kinetic energy
@@ -49,7 +49,7 @@ TRACE_COUNT = {"chunk": 0}
 
 @dataclass(frozen=True)
 class Rest:
-    """When a run is at rest (SPEC D6): kinetic energy below ``ke_threshold`` and the
+    """When a run is at rest (capabilities D6): kinetic energy below ``ke_threshold`` and the
     unbalanced-force ratio below ``unbalanced_threshold`` at ``checks`` consecutive chunk
     ends. ``ke_threshold`` None: 1e-4 · Σm · |g| · R̄ (YADE's criterion)."""
 

@@ -1,4 +1,4 @@
-"""Simulation state and parameters of the LS-DEM engine (SPEC D, DESIGN "Data model").
+"""Simulation state and parameters of the LS-DEM engine (capabilities D1–D8).
 
 `State` holds the N grains (one code path for d = 2 and 3; d is read from the
 arrays). `Params` holds the material and run constants as a traced pytree (so
@@ -215,7 +215,7 @@ def init_state(x, templates, *, orientation=None, template=None, v=None, w=None,
 
 
 def remove(state: State, indices) -> State:
-    """Deactivate grains ``indices`` (SPEC D5): same shapes, so nothing recompiles."""
+    """Deactivate grains ``indices`` (capabilities D5): same shapes, so nothing recompiles."""
     idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
     if idx.size and (idx.min() < 0 or idx.max() >= state.n_grains):
         raise ValueError(f"indices must be in [0, {state.n_grains}), got {idx.min()}..{idx.max()}")

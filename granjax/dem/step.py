@@ -5,7 +5,7 @@ jittable (brax / jax-md style): params is a traced pytree, so the step vmaps
 over a leading batch axis of (state, contacts, params) and differentiates
 w.r.t. stiffness, friction, level-set values and initial positions.
 
-Order inside a step (SPEC D2–D3): half kick with the stored forces, drift
+Order inside a step (capabilities D2–D3): half kick with the stored forces, drift
 (translation; 2D angle / 3D principal-axis splitting rotation), contact
 detection and forces at the new configuration with the half-step velocities
 (tangential springs advance by v_t dt), damping, second half kick.
@@ -35,7 +35,7 @@ from granjax.dem.state import Params, State
 
 @struct.dataclass
 class ContactForces:
-    """Per-contact output of the force evaluation (SPEC D7)."""
+    """Per-contact output of the force evaluation (capabilities D7)."""
 
     pairs: jnp.ndarray        # [P, 2] grain pairs (padding N)
     force: jnp.ndarray        # [P, d] total contact force on i (−force on j), N
@@ -214,8 +214,8 @@ def evaluate_forces(state: State, contacts: Contacts, templates, params: Params,
 
 
 # The public evaluations are compiled (one program per shape): called op by op, as
-# host-side code does (a packing's final measurement), each call compiled every primitive
-# of the narrow phase separately (~0.5 s per call of a 12-grain 2D packing, measured).
+# host-side code does (a packing's final measurement), each call would compile every
+# primitive of the narrow phase separately.
 @jax.jit
 def refresh_forces(state: State, contacts: Contacts, templates, params: Params) -> State:
     """Recompute ``state.force``/``torque`` at the current configuration without advancing springs."""
@@ -225,7 +225,7 @@ def refresh_forces(state: State, contacts: Contacts, templates, params: Params) 
 
 @jax.jit
 def contact_forces(state: State, contacts: Contacts, templates, params: Params) -> ContactForces:
-    """Per-contact forces, contact points, overlaps and per-grain F^n_i = Σ_j |F^n_ij| (SPEC D7).
+    """Per-contact forces, contact points, overlaps and per-grain F^n_i = Σ_j |F^n_ij| (capabilities D7).
 
     Evaluated at the given state with the stored tangential history (not advanced).
     """
@@ -308,7 +308,7 @@ def energy(state: State, contacts: Contacts, templates, params: Params):
 
 
 def critical_dt(templates, params: Params, *, contact_fraction: float = 0.1) -> float:
-    """Critical time step estimate 2/ω_max of the stiffest single contact, s (SPEC D3).
+    """Critical time step estimate 2/ω_max of the stiffest single contact, s (capabilities D3).
 
     k_eff: point law k_n; node law α k_n pen_ref^{α−1} × (``contact_fraction`` of
     the grain's total node weight), pen_ref = 0.05 R_min. ω_max² = k_eff (2/m +

@@ -1,4 +1,4 @@
-"""Per-grain and average stress from contact forces (Love–Weber; SPEC D7).
+"""Per-grain and average stress from contact forces (Love–Weber; capabilities D7).
 
 For grain i with volume V_i (2D: area, per unit thickness) and contacts c
 (grain–grain and grain–wall) at points x_c carrying forces f_c on i,

@@ -1,4 +1,4 @@
-"""Analytic walls: planes, boxes, cylinders and frusta (cones) (SPEC D4).
+"""Analytic walls: planes, boxes, cylinders and frusta (cones) (capabilities D4).
 
 A `Walls` pytree holds W walls of three kinds in flat arrays so one code path
 evaluates all of them (the kinds are selected with ``where``, no Python

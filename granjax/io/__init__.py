@@ -1,4 +1,4 @@
-"""Configs, run folders and file export (SPEC X1–X4): the bottom floor of granjax's orchestration.
+"""Configs, run folders and file export (capabilities X1–X4): the bottom floor of granjax's orchestration.
 
 `granjax.io.config` validates configs into frozen dataclasses (`param`,
 `check_fields`, `load_config`, `ConfigError`) read from YAML files and ``--set``

@@ -1,4 +1,4 @@
-"""YAML configs loaded into validated frozen dataclasses (SPEC X1–X2).
+"""YAML configs loaded into validated frozen dataclasses (capabilities X1–X2).
 
 A job declares its config as a frozen dataclass whose fields use `param` to
 state the allowed range, the choices, the unit and a help line::

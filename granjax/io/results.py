@@ -1,4 +1,4 @@
-"""Run folders, run records, atomic writes and simulation checkpoints (SPEC X1, X3).
+"""Run folders, run records, atomic writes and simulation checkpoints (capabilities X1, X3).
 
 A run folder holds one run of one job::
 

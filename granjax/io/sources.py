@@ -1,4 +1,4 @@
-"""Where a config's values come from: YAML files and ``--set`` overrides, and `ConfigError` (SPEC X1–X2).
+"""Where a config's values come from: YAML files and ``--set`` overrides, and `ConfigError` (capabilities X1–X2).
 
 `read_yaml` refuses duplicate keys (PyYAML keeps the last one silently);
 `apply_overrides` applies ``key.sub=value`` strings with YAML scalar rules and

@@ -1,4 +1,4 @@
-"""VTK XML PolyData (``.vtp``) export of grains and contacts for ParaView (SPEC X4).
+"""VTK XML PolyData (``.vtp``) export of grains and contacts for ParaView (capabilities X4).
 
 Written with numpy and the standard library only (format: VTK "XML File
 Formats", PolyData; ParaView and the VTK readers open it). Two encodings:

@@ -1,4 +1,4 @@
-"""Jobs: what ``granjax run`` runs (SPEC X1–X3), the top floor of granjax.
+"""Jobs: what ``granjax run`` runs (capabilities X1–X3), the top floor of granjax.
 
 A config names its job (``job: packing``); the job's config schema is a frozen
 dataclass validated by `granjax.io.config`, and the library's own parameter

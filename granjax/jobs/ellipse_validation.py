@@ -1,4 +1,4 @@
-"""Frictionless-ellipse validation (§5.5, fig 5.8; SPEC P5): φ and Z against aspect ratio.
+"""Frictionless-ellipse validation (§5.5, fig 5.8; capabilities P5): φ and Z against aspect ratio.
 
 Run: ``granjax run configs/ellipse_validation.yaml`` (reduced, CPU) or
 ``configs/ellipse_validation_thesis.yaml`` (thesis size: 900 identical ellipses

@@ -1,4 +1,4 @@
-"""The ``packing`` job: pluviate grains of chosen shapes, measure φ and Z, picture them (SPEC P1–P4, X1–X4).
+"""The ``packing`` job: pluviate grains of chosen shapes, measure φ and Z, picture them (capabilities P1–P4, X1–X4).
 
 Config (``configs/quickstart.yaml``)::
 
@@ -250,7 +250,7 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
 
 
 def _rve_study(pk):
-    """Z in circles of diameter 1, 2, … m about the mean centroid (§5.5, SPEC P3)."""
+    """Z in circles of diameter 1, 2, … m about the mean centroid (§5.5, capabilities P3)."""
     from granjax.packing import measure
 
     x = np.asarray(pk.state.x)

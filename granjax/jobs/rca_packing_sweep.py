@@ -1,4 +1,4 @@
-"""The (R, C, A) → (φ, Z) packing sweep of §5.2–5.3 (SPEC P6, fig 5.5).
+"""The (R, C, A) → (φ, Z) packing sweep of §5.2–5.3 (capabilities P6, fig 5.5).
 
 Run after a cloning sweep (the ``rca_sweep`` job, `granjax.jobs.rca_sweep`):
 ``granjax run configs/rca_packing_sweep.yaml --set library=RUN/library.npz``

@@ -1,4 +1,4 @@
-"""The (R, C, A) cloning sweep of §5.1 (SPEC C2): a shape library over a grid of targets, fig 5.3.
+"""The (R, C, A) cloning sweep of §5.1 (capabilities C2): a shape library over a grid of targets, fig 5.3.
 
 Run: ``granjax run configs/rca_sweep.yaml`` (reduced, CPU) or
 ``configs/rca_sweep_full.yaml`` (thesis size: R 0.2–1.0, C 0.7–1.0,

@@ -1,4 +1,4 @@
-"""The job runner: run folders, records, status and signals around a job (SPEC X1–X3).
+"""The job runner: run folders, records, status and signals around a job (capabilities X1–X3).
 
 `run_config` is the library form of ``granjax run``: it validates the config
 before anything is written, creates the run folder, records versions / device /

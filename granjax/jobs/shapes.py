@@ -12,7 +12,7 @@ Writes ``plots/shapes_2d.png`` / ``plots/shapes_3d.png``, ``templates_2d.npz`` /
 ``templates_3d.npz`` (the stacked `GrainTemplates` arrays), ``vtk/shapes_2d.vtp``
 and results.json with per shape: area or volume, mass, inertia, bounding
 radius, node count and, for 2D shapes when `granjax.shape` provides them, the
-descriptors R, C, A of eqs 5.1–5.3 (SPEC G6, M1–M3).
+descriptors R, C, A of eqs 5.1–5.3 (capabilities G6, M1–M3).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from granjax.jobs.registry import JobSpec
 __all__ = ["CANONICAL_SHAPES", "SHAPES_JOB", "ShapeSpec", "ShapesConfig", "available_shapes", "build_shape",
            "shapes_job"]
 
-#: Constructor names of SPEC G6, looked up in `granjax.shape` then `granjax.shape.library`.
+#: Constructor names of capabilities G6, looked up in `granjax.shape` then `granjax.shape.library`.
 CANONICAL_SHAPES = ("disk", "ellipse", "rounded_polygon", "capsule", "superellipse", "three_disk_clump",
                     "sphere", "ellipsoid", "rounded_box", "superquadric")
 

@@ -1,4 +1,4 @@
-"""The ``vae_train`` and ``vae_latent_dim`` jobs of `granjax run` (SPEC V1–V5, X1–X3).
+"""The ``vae_train`` and ``vae_latent_dim`` jobs of `granjax run` (capabilities V1–V5, X1–X3).
 
 ``vae_train``: build (or load from cache) the image set, split off held-out
 grains, train the VAE with orbax checkpoints in the run folder (``granjax run

@@ -1,4 +1,4 @@
-"""Learned shape space: a Flax NNX VAE of grain images with a PCA-rotated latent space (§5.1, SPEC V1–V5).
+"""Learned shape space: a Flax NNX VAE of grain images with a PCA-rotated latent space (§5.1, capabilities V1–V5).
 
 Public API: `VAE` (Tables 5.2 / 5.3), `encode`, `decode`, the loss of eq 5.5
 (`loss_terms`), `train` (optax, resumable), `evaluate`, `save` / `restore`

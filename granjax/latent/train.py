@@ -1,4 +1,4 @@
-"""Training, evaluation and orbax checkpoints of the grain VAE (§5.1, eq 5.5; SPEC V1, V5, X3).
+"""Training, evaluation and orbax checkpoints of the grain VAE (§5.1, eq 5.5; capabilities V1, V5, X3).
 
 Training is Adam (optax) on the batch-mean loss of eq 5.5; one epoch is one
 jitted `lax.scan` over its batches with the whole image set on the device.
@@ -229,7 +229,7 @@ def train(model: VAE, images, *, config: TrainConfig = TrainConfig(), eval_image
 
     Args:
       model: the VAE (its parameters are the starting point unless a checkpoint is resumed).
-      images: training images, float in [0, 1] (SPEC G5).
+      images: training images, float in [0, 1] (capabilities G5).
       config: `TrainConfig` (epochs is the total, counting resumed epochs).
       eval_images: held-out images; their mean loss terms (z = μ + σε with a
         fixed key) and IoU are added to the history each epoch.

@@ -1,4 +1,4 @@
-"""The convolutional VAE of grain images (Tables 5.2 / 5.3, eq 5.5; SPEC V1).
+"""The convolutional VAE of grain images (Tables 5.2 / 5.3, eq 5.5; capabilities V1).
 
 Architecture (thesis sizes; ``widths`` and ``latent_dim`` are configurable so a
 CPU-sized model exists beside the thesis-sized one):
@@ -30,7 +30,7 @@ which is what reproduces the table's output sizes 3, 7, 15, 31, 64; the
 decoder returns logits and `decode` applies the sigmoid, so the Bernoulli
 log-likelihood of eq 5.5 is computed stably from logits.
 
-Arrays are NHWC: images [B, 64, 64] (grain white = 1 on black = 0, SPEC G5),
+Arrays are NHWC: images [B, 64, 64] (grain white = 1 on black = 0, capabilities G5),
 the channel axis is added inside.
 """
 
@@ -86,8 +86,8 @@ def conv_kernel_init(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) ->
     for a convolution kernel [*window, in, out], drawn as the [prod(window)·in, out] matrix
     and reshaped: the same fan-in, the same random bits in the same row-major order, hence
     the same values (tested). XLA's CPU compiler takes seconds for JAX's threefry random bits
-    over a 4-D shape (1.8 s for [4, 4, 8, 8], 4.2 s for [4, 4, 8, 16]) and ~0.3 s over a
-    2-D one, so building the VAE went from ~30 s of compiles to a few."""
+    over a 4-D shape and a fraction of that over a 2-D one, which keeps building the VAE's
+    initial parameters to a few seconds of compiles (benchmarks/bench_vae.py)."""
     shape = tuple(int(v) for v in shape)
     return _LECUN_NORMAL(key, (int(np.prod(shape[:-1])), shape[-1]), dtype).reshape(shape)
 

@@ -1,4 +1,4 @@
-"""Packing studies: pluviation setups and mesoscale measures (φ, Z, RVE; SPEC P1–P5)."""
+"""Packing studies: pluviation setups and mesoscale measures (φ, Z, RVE; capabilities P1–P5)."""
 
 from granjax.packing.measure import (
     PackingFraction,

@@ -6,7 +6,7 @@ finished packing, not inside the engine's step, and Voronoi tessellation
 
 Thesis: §5.2 (RVE: circle of diameter D = 50 m about the mean centroid; φ from a
 Voronoi tessellation of the surface points; Z = mean number of grains a grain
-touches) and §5.5 "Determination of RVE size" (SPEC P2, P3).
+touches) and §5.5 "Determination of RVE size" (capabilities P2, P3).
 """
 
 from __future__ import annotations
@@ -223,7 +223,7 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
 
     Thesis §5.2 ("performing a Voronoi tessellation on the points on the
     particles' surface in order to calculate the area of the domain, then using
-    the known area of the grains to calculate φ for a given RVE"); SPEC P2.
+    the known area of the grains to calculate φ for a given RVE"); capabilities P2.
     Points shared exactly by two grains (one Voronoi region) give half its area to each.
     """
     pts = np.asarray(nodes, dtype=np.float64)
@@ -471,7 +471,7 @@ def rve_study(centroids, contacts, *, diameters=None, active=None, center=None, 
       reference: the Z to compare against (default: Z over every active grain
         that is not wall-adjacent, i.e. the largest wall-free RVE).
 
-    Thesis §5.5 "Determination of RVE size"; SPEC P3. **(reading)** the text
+    Thesis §5.5 "Determination of RVE size"; capabilities P3. **(reading)** the text
     compares Z̄_i with "Z" and the caption of fig 5.9 writes |Z̄_i − Z_i|; both
     are returned (``deviation`` and ``fluctuation``).
     """

@@ -1,4 +1,4 @@
-"""Pluviation: grains rain from a gas state into a box and settle under gravity (§5.2, SPEC P1).
+"""Pluviation: grains rain from a gas state into a box and settle under gravity (§5.2, capabilities P1).
 
 The 2D setup of §5.2 / Table 5.1, every number a parameter of `Pluviation`
 with the thesis value as default:
@@ -9,7 +9,7 @@ with the thesis value as default:
 * a box 108 m wide and 402 m high (900 grains of 10 shapes × 90, each of area
   6 m²), gravity 9.81 m/s²;
 * density 2650 kg/m³, μ = 0.5, restitution 0.4 (normal) / 0.5 (shear);
-* run until at rest (`granjax.dem.run`, SPEC D6).
+* run until at rest (`granjax.dem.run`, capabilities D6).
 
 **Stiffness (a documented deviation).** Table 5.1's k_n = 10¹¹ kg/s² is a
 bare spring per node in the thesis code. granjax's node law is a traction

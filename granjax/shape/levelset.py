@@ -1,7 +1,7 @@
 """Level-set grids: interpolation of the signed distance Φ and its gradient.
 
 All kernels here are written for one point and one grid (unbatched) and batched
-with `jax.vmap` at the call site. Conventions (SPEC G1/G2):
+with `jax.vmap` at the call site. Conventions (capabilities G1/G2):
 
 * ``phi[i, j(, k)]`` is Φ at ``origin + spacing * (i, j(, k))``; Φ < 0 inside.
 * ``grid_shape`` is the number of valid grid points per axis. Grids of several
@@ -10,7 +10,7 @@ with `jax.vmap` at the call site. Conventions (SPEC G1/G2):
 * Outside the valid grid, Φ is continued as Φ(x_c) + |x − x_c| with x_c the
   nearest point of the grid box. It is positive (grids carry a positive margin
   around the grain), continuous, and its gradient points away from the box — a
-  "safe positive value" in the sense of SPEC G2.
+  "safe positive value" in the sense of capabilities G2.
 
 Two interpolants:
 

@@ -7,7 +7,7 @@ import pytest
 
 from granjax.cloning import GAParams, ShapeLibrary, clone_2d, clone_batch, clone_library, clone_stream
 from granjax.cloning.cost import population_cost_fn
-from granjax.cloning.ga2d import (_crossover, _ensure_creator, _evaluate, _mutate, _Run, initial_control_points,
+from granjax.cloning.ga2d import (crossover, ensure_creator, evaluate_population, mutate, GARun, initial_control_points,
                                  polar_to_xy)
 from granjax.shape import descriptors2d as d2
 
@@ -80,7 +80,7 @@ def test_sharp_corner_penalty_counts_corners():
 
 
 def _grain(points):
-    _ensure_creator()
+    ensure_creator()
     from deap import creator
 
     return creator.GranjaxGrain([list(map(float, p)) for p in points])
@@ -103,7 +103,7 @@ def test_mutation_moves_selected_points_by_gaussian_steps_of_the_configured_sigm
     steps, moved = [], np.zeros((trials, n_points), bool)
     for t in range(trials):
         ind = _grain(start)
-        out = _mutate(ind, rng, params)
+        out = mutate(ind, rng, params)
         assert out == (ind,) and out[0] is ind  # DEAP's contract: mutated in place, as a 1-tuple
         after = np.asarray(list(ind))
         assert after.shape == (n_points, 2) and np.all(np.isfinite(after))
@@ -143,7 +143,7 @@ def test_mutation_reflects_radii_at_zero_and_obeys_its_probability_bounds():
     r, th = [], []
     for _ in range(4000):
         ind = _grain(np.column_stack([np.full(8, 0.1), np.zeros(8)]))
-        _mutate(ind, rng, params)
+        mutate(ind, rng, params)
         after = np.asarray(list(ind))
         r.append(after[:, 0])
         th.append(after[:, 1])
@@ -159,7 +159,7 @@ def test_mutation_reflects_radii_at_zero_and_obeys_its_probability_bounds():
     start = initial_control_points(0.5, 8, 300.0)
     ind = _grain(start)
     for _ in range(100):
-        _mutate(ind, rng, GAParams(p_point=0.0))
+        mutate(ind, rng, GAParams(p_point=0.0))
     np.testing.assert_array_equal(np.asarray(list(ind)), start)
 
 
@@ -171,8 +171,8 @@ def test_mutation_and_crossover_are_deterministic_for_a_seed():
         rng = random.Random(seed)
         a, b = _grain(start), _grain(start * [1.1, 1.0])
         for _ in range(50):
-            _mutate(a, rng, params)
-            _crossover(a, b, rng, params)
+            mutate(a, rng, params)
+            crossover(a, b, rng, params)
         return np.asarray(list(a)), np.asarray(list(b))
 
     first, again, other = run(7), run(7), run(8)
@@ -192,7 +192,7 @@ def test_crossover_swaps_selected_points_and_keeps_the_rest():
     swapped = np.zeros((trials, n_points), bool)
     for t in range(trials):
         a, b = _grain(p1), _grain(p2)
-        out = _crossover(a, b, rng, params)
+        out = crossover(a, b, rng, params)
         assert out[0] is a and out[1] is b  # in place, DEAP's mate contract
         ca, cb = np.asarray(list(a)), np.asarray(list(b))
         from_2 = np.all(ca == p2, axis=1)
@@ -215,9 +215,9 @@ def test_crossover_swaps_selected_points_and_keeps_the_rest():
     assert _within(k.var(ddof=1), var, var * np.sqrt(2 / trials))
     # p_swap = 0 and 1: the parents unchanged / exchanged whole.
     a, b = _grain(p1), _grain(p2)
-    _crossover(a, b, rng, GAParams(p_swap=0.0))
+    crossover(a, b, rng, GAParams(p_swap=0.0))
     np.testing.assert_array_equal(np.asarray(list(a)), p1)
-    _crossover(a, b, rng, GAParams(p_swap=1.0))
+    crossover(a, b, rng, GAParams(p_swap=1.0))
     np.testing.assert_array_equal(np.asarray(list(a)), p2)
     np.testing.assert_array_equal(np.asarray(list(b)), p1)
 
@@ -307,21 +307,21 @@ def test_unchanged_offspring_keep_a_cost_equal_to_reevaluation():
     # evaluation of their control points: the cost is a deterministic
     # function of the points; a call of another size may round differently
     # (1e-16 relative seen in float64, 1e-12 allowed).
-    _ensure_creator()
+    ensure_creator()
     params = GAParams(max_generations=10)
     fn = population_cost_fn(params)
     target = (0.5, 0.9, 0.6)
-    run = _Run(0, target, initial_control_points(0.6, 8, 300.0), params, random.Random(3), [])
+    run = GARun(0, target, initial_control_points(0.6, 8, 300.0), params, random.Random(3), [])
     kept = 0
     for _ in range(6):
         offspring = run.propose()
         stale = [ind for ind in offspring if ind.fitness.valid]
         kept += len(stale)
         cached = [ind.fitness.values[0] for ind in stale]
-        _evaluate(fn, [[ind for ind in offspring if not ind.fitness.valid]], [target])
+        evaluate_population(fn, [[ind for ind in offspring if not ind.fitness.valid]], [target])
         run.accept(offspring)
         fresh = [_creator_copy(ind) for ind in stale]
-        _evaluate(fn, [fresh], [target])
+        evaluate_population(fn, [fresh], [target])
         np.testing.assert_allclose([ind.fitness.values[0] for ind in fresh], cached, rtol=1e-12)
     # p_mutate = 0.5 and p_crossover = 0.2: about 0.5 · 0.8 = 40 % of the
     # offspring are untouched; over 5 generations of 50 that is ~100 ± 11.
@@ -438,7 +438,7 @@ def test_library_in_worker_processes_equals_one_process(tmp_path):
 
 
 def test_library_workers_argument_and_worker_errors():
-    from granjax.cloning.library import _clone_in_workers
+    from granjax.cloning.library import clone_in_workers
 
     with pytest.raises(ValueError, match="workers must be an integer >= 1"):
         clone_library([(0.6, 0.95, 0.6)], key=0, workers=0)
@@ -448,6 +448,6 @@ def test_library_workers_argument_and_worker_errors():
     # worker's traceback (here an aspect ratio of 0 that skipped validation).
     got = []
     with pytest.raises(RuntimeError, match=r"a worker failed(.|\n)*target aspect ratio A = 0.0"):
-        _clone_in_workers([(0, (0.5, 0.9, 0.0), 0)], {"max_generations": 2}, 2, 2,
+        clone_in_workers([(0, (0.5, 0.9, 0.0), 0)], {"max_generations": 2}, 2, 2,
                           lambda k, r: got.append(k), None)
     assert got == []

@@ -1,4 +1,4 @@
-"""Differentiability (SPEC D10): jax.grad of an end-of-run quantity vs central differences."""
+"""Differentiability (capabilities D10): jax.grad of an end-of-run quantity vs central differences."""
 
 import numpy as np
 import jax

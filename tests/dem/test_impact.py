@@ -1,4 +1,4 @@
-"""Normal impacts on a wall: restitution, contact duration, point law (SPEC D2, issue "Must show")."""
+"""Normal impacts on a wall: restitution, contact duration, point law (capabilities D2, issue "Must show")."""
 
 import numpy as np
 import pytest

@@ -1,16 +1,16 @@
-"""granjax loads jax-md's partition and space without the rest of jax-md (`dem._jaxmd`)."""
+"""granjax loads jax-md's partition and space without the rest of jax-md (`dem.jaxmd_modules`)."""
 
 import subprocess
 import sys
 
 SCRIPT = r"""
 import sys
-from granjax.dem import _jaxmd
-partition = _jaxmd.module("partition")
-space = _jaxmd.module("space")
+from granjax.dem import jaxmd_modules
+partition = jaxmd_modules.module("partition")
+space = jaxmd_modules.module("space")
 loaded = sorted(k for k in sys.modules if k == "jax_md" or k.startswith("jax_md."))
 assert loaded == ["jax_md.dataclasses", "jax_md.partition", "jax_md.space", "jax_md.util"], loaded
-assert _jaxmd.module("partition") is partition  # loaded once
+assert jaxmd_modules.module("partition") is partition  # loaded once
 import jax_md  # the user's own import afterwards: the real package, the same submodules
 assert jax_md.partition is partition and jax_md.space is space
 assert "jax_md.rigid_body" in sys.modules and hasattr(jax_md, "energy")

@@ -106,7 +106,7 @@ def test_collision_across_the_boundary_equals_the_same_collision_inside(d, glanc
     # image is used (round(dx / L) = 0, so the shift is exactly 0 and min-image is dx), but
     # the two are separate XLA programs (the periodic one has the shift), which XLA may fuse
     # and round differently. Measured: bit-identical in 2D, ≤ 3.6e-15 of each quantity's
-    # scale in 3D (XLA's classic CPU fusion emitters, granjax._xla); 1e-12 leaves a ×300
+    # scale in 3D (XLA's classic CPU fusion emitters, granjax.xla_defaults); 1e-12 leaves a ×300
     # margin and is 4 orders below the across-vs-middle tolerance above.
     for k in ("x", "v", "w", "orientation", "force", "torque"):
         np.testing.assert_allclose(m_[k], f[k], rtol=0, atol=1e-12 * np.abs(f[k]).max())

@@ -1,4 +1,4 @@
-"""Love–Weber grain stress (SPEC D7) against the continuum node law."""
+"""Love–Weber grain stress (capabilities D7) against the continuum node law."""
 
 import numpy as np
 import jax

@@ -1,4 +1,4 @@
-"""Plots draw what they are given (SPEC X4): colours at grain pixels, widths ∝ force, map values."""
+"""Plots draw what they are given (capabilities X4): colours at grain pixels, widths ∝ force, map values."""
 
 import subprocess
 import sys

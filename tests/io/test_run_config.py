@@ -1,4 +1,4 @@
-"""Config schemas: validation errors name the key, the source and the allowed range (SPEC X1–X2)."""
+"""Config schemas: validation errors name the key, the source and the allowed range (capabilities X1–X2)."""
 
 from dataclasses import dataclass
 from typing import Literal

@@ -1,4 +1,4 @@
-"""Run folders, atomic writes and checkpoints (SPEC X1, X3)."""
+"""Run folders, atomic writes and checkpoints (capabilities X1, X3)."""
 
 import json
 import subprocess

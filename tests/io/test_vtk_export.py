@@ -1,4 +1,4 @@
-"""VTK PolyData export re-read: counts, connectivity and values survive exactly (SPEC X4)."""
+"""VTK PolyData export re-read: counts, connectivity and values survive exactly (capabilities X4)."""
 
 import xml.etree.ElementTree as ET
 

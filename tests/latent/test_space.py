@@ -166,7 +166,7 @@ def test_a_decoded_grain_packs_in_the_engine(space):
     assert pk.reached_rest
     # At rest every grain is inside the box and the walls carry the weight:
     # the vertical wall force equals the total weight within the rest
-    # criterion's unbalanced-force ratio (< 0.01, SPEC D6) plus the
+    # criterion's unbalanced-force ratio (< 0.01, capabilities D6) plus the
     # remaining kinetic energy's share (KE < 1e-4 N m̄ g R̄): 2 % allowed.
     x = np.asarray(pk.state.x)
     assert np.all((x > pk.box[0]) & (x < pk.box[1]))

@@ -1,4 +1,4 @@
-"""Packing measures on constructed arrangements with known answers (SPEC P2, P3).
+"""Packing measures on constructed arrangements with known answers (capabilities P2, P3).
 
 Exactness argument for the lattices: every disk carries the same node set, symmetric
 under the reflections that map a lattice neighbour onto the grain (node angles

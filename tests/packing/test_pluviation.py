@@ -1,4 +1,4 @@
-"""Pluviation (§5.2, SPEC P1) and the packing job: gas state, resume, run folder."""
+"""Pluviation (§5.2, capabilities P1) and the packing job: gas state, resume, run folder."""
 
 import json
 
@@ -212,7 +212,7 @@ def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path, resumable):
 
 @pytest.mark.slow
 def test_3d_box_deposition_settles_on_the_floor_and_measures():
-    # 3D counterpart of §5.2 (SPEC P1, "the same for 3D"): 48 spheres rain from a 4 × 4 × 3
+    # 3D counterpart of §5.2 (capabilities P1, "the same for 3D"): 48 spheres rain from a 4 × 4 × 3
     # gas grid into a box and settle; the floor then carries the weight, and φ of the
     # packing's central sub-volume is a set-Voronoi ratio below the densest sphere packing.
     from granjax.dem import walls as W

@@ -1,4 +1,4 @@
-"""2D descriptors (SPEC M1–M3, thesis §5.1) against closed forms.
+"""2D descriptors (capabilities M1–M3, thesis §5.1) against closed forms.
 
 Test shapes are generated here with numpy: ellipses (points uniform in the
 parametric angle), squares with rounded corners (points uniform in arc

@@ -1,4 +1,4 @@
-"""3D descriptors (SPEC M4–M7, thesis §3.1) against closed forms.
+"""3D descriptors (capabilities M4–M7, thesis §3.1) against closed forms.
 
 Meshes are generated here: Platonic solids (Qhull triangulation of their
 vertices, faces turned outward), icosphere (subdivided icosahedron; from

@@ -1,4 +1,4 @@
-"""Grain ↔ image (SPEC G5) and labelled scans → templates (SPEC G3)."""
+"""Grain ↔ image (capabilities G5) and labelled scans → templates (capabilities G3)."""
 
 import numpy as np
 import pytest

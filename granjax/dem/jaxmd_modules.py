@@ -2,10 +2,10 @@
 
 ``import jax_md`` runs the package's ``__init__``, which imports every jax-md module;
 ``jax_md.rigid_body`` and ``jax_md.energy`` evaluate arrays at import time, op by op, and on
-the CPU each op compiles: 12.6–13.7 s per process (measured on the 2-core CI VM with
-jax-md 0.2.29), paid by every `granjax run` and every test worker, against 0.11 s for
-the three small modules the broad phase uses (``partition``, ``space`` and their
-``util`` / ``dataclasses``). `module` loads those through a placeholder parent package and
+the CPU each op compiles: seconds per process, paid by every `granjax run` and every test
+worker, against a fraction of a second for the small modules the broad phase uses
+(``partition``, ``space`` and their ``util`` / ``dataclasses``;
+`tests/dem/test_jaxmd_import.py`). `module` loads those through a placeholder parent package and
 then removes the placeholder, so a later ``import jax_md`` (by the user) still runs the real
 ``__init__``, which binds the same submodule objects. If jax-md is already imported, or the
 placeholder route fails (a jax-md whose submodules need the package's ``__init__``), the
