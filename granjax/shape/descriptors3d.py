@@ -201,10 +201,10 @@ def _neighbour_pairs(v, f, normals, scale):
     else:
         pairs = cKDTree(v).query_pairs(r=scale, output_type="ndarray")
         ring = adj.tocoo()
-        i = np.concatenate([pairs[:, 0], pairs[:, 1], ring.row])
-        j = np.concatenate([pairs[:, 1], pairs[:, 0], ring.col])
-        code = np.unique(i.astype(np.int64) * n + j)
-        i, j = code // n, code % n
+        # the 1-ring pairs the ball misses (query_pairs: distance <= r, each pair once)
+        far = np.linalg.norm(v[ring.row] - v[ring.col], axis=1) > scale
+        i = np.concatenate([pairs[:, 0], pairs[:, 1], ring.row[far]])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0], ring.col[far]])
     keep = (i != j) & (np.einsum("ij,ij->i", normals[i], normals[j]) > 0)
     return i[keep], j[keep]
 
@@ -216,28 +216,38 @@ def principal_curvatures(vertices, faces, *, scale: float | None = None):
     k_max [n]) in 1/length, positive where the surface is convex (1/r for
     a sphere of radius r).
 
-    At each vertex i, with the unit normal n_i (area-weighted face normals),
-    each reference point j gives the normal curvature of the circle tangent
-    to the surface at p_i that passes through p_j, κ_ij = −2 (p_j − p_i)·n_i
-    / |p_j − p_i|², in the tangent direction θ_ij of p_j. Euler's formula
-    κ(θ) = A cos²θ + 2B cosθ sinθ + C sin²θ is fitted to them by least squares
-    weighted by the vertex weights w_j, together with two odd terms that
-    absorb the error of the estimated normal; k_min, k_max are the
-    eigenvalues of [[A, B], [B, C]] (normal curvatures after Chen & Schmitt
-    1992). On a sphere every κ_ij is
-    exactly 1/r whatever the scale; on a smooth surface κ_ij is the normal
-    curvature averaged over the chord, so a larger scale smooths features
-    smaller than it — the thesis's "curvature at a length scale".
+    At each vertex i, with the unit normal n_i (area-weighted face normals)
+    and d_j = p_j − p_i for each reference point j, the sphere tangent to
+    the surface at p_i through p_j satisfies −2 d_j·n_i = κ_ij |d_j|²: κ_ij
+    is the normal curvature in the tangent direction θ_ij of p_j, averaged
+    over the chord (after Chen & Schmitt 1992). Euler's formula
+    κ(θ) = A cos²θ + 2B cosθ sinθ + C sin²θ is fitted in that form,
 
-    The length scale (§3.1: the distance between the point of interest and
-    its reference points) is ``scale``: the reference points are the
-    vertices within Euclidean distance ``scale`` on the same side
-    (n_i·n_j > 0), always including the 1-ring (so a scale below the edge
-    length means the 1-ring; a vertex with fewer than 5 reference points is
-    a ValueError). ``scale=None`` uses the 2-ring, i.e. a scale of
-    about twice the mesh's edge length: the mesh coarseness sets the scale,
-    as in the thesis's multi-resolution meshes. Accuracy on the test
-    meshes is stated in tests/shape/test_descriptors_3d.py.
+        −2 d_j·n_i ≈ |d_j|² κ(θ_j) + 2 t·d_j,
+
+    by least squares on the *heights* (residuals in length, weighted by the
+    vertex weights w_j), with a tangent vector t that absorbs the error of
+    the estimated normal (a tilt t of n_i changes d_j·n_i by −t·d_j exactly).
+    k_min, k_max are the eigenvalues of [[A, B], [B, C]]. The model is exact
+    on a sphere for any placement of the vertices on it and any normal
+    error. Fitting heights rather than κ_ij = −2 d_j·n_i / |d_j|² itself is
+    what makes it robust on marching-cubes meshes: their vertices sit off the
+    surface by ε = O(h²κ) and come in near-coincident pairs (|d| ≪ edge), for
+    which the error 2ε/|d|² of κ_ij is unbounded; as a height the same error
+    is ε, and a near point carries little weight (leverage |d|²).
+
+    On a smooth surface κ_ij is the normal curvature averaged over the chord,
+    so a larger scale smooths features smaller than it — the thesis's
+    "curvature at a length scale". The length scale (§3.1: the distance
+    between the point of interest and its reference points) is ``scale``:
+    the reference points are the vertices within Euclidean distance
+    ``scale`` on the same side (n_i·n_j > 0), always including the 1-ring (so
+    a scale below the edge length means the 1-ring; a vertex with fewer than
+    5 reference points is a ValueError). ``scale=None`` uses the 2-ring, i.e.
+    a scale of about twice the mesh's edge length: the mesh coarseness sets
+    the scale, as in the thesis's multi-resolution meshes. Accuracy on the
+    test meshes is stated in tests/shape/test_descriptors_3d.py and
+    docs/descriptors.md.
     """
     v, f = _check_mesh(vertices, faces)
     if scale is not None and not scale > 0:
@@ -258,43 +268,45 @@ def _principal_curvatures(v, f, scale):
     counts = np.bincount(i, minlength=n)
     if counts.min() < 5:
         worst = int(np.argmin(counts))
-        edge = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).mean()
         raise ValueError(
             f"scale = {scale} is too small for this mesh: vertex {worst} has "
             f"{counts.min()} reference points, the fit needs >= 5 "
-            f"(mean edge length {edge:.4g}; use scale >= ~2 edge lengths or None)")
+            f"(mean edge length {_mean_edge(v, f):.4g}; use scale >= ~2 edge lengths or None)")
     d = v[j] - v[i]
     u = np.einsum("ij,ij->i", d, e1[i])
     w_ = np.einsum("ij,ij->i", d, e2[i])
     h = np.einsum("ij,ij->i", d, normals[i])
-    # Normal curvature towards j: the circle tangent to the plane at p_i
-    # through p_j has curvature −2 h / |d|² (exact on a sphere at any scale).
-    kappa = -2.0 * h / np.einsum("ij,ij->i", d, d)
-    rho2 = u * u + w_ * w_
-    cu, cv = u / np.sqrt(rho2), w_ / np.sqrt(rho2)
-    # Euler's formula κ(θ) = A cos²θ + 2B cosθ sinθ + C sin²θ, fitted by
-    # least squares weighted by the reference points' vertex weights. A tilt
-    # t of the estimated normal adds −2 (t·θ̂)/ρ to κ_ij; the two odd terms
-    # cosθ/ρ, sinθ/ρ absorb it (vertex normals of a mesh are off by O(h),
-    # which would otherwise leave an O(1) error at the 2-ring scale).
-    rho = np.sqrt(rho2) / np.sqrt(np.bincount(i, weights=rho2, minlength=n) / np.bincount(i, minlength=n))[i]
-    phi = np.stack([cu * cu, 2 * cu * cv, cv * cv, cu / rho, cv / rho], axis=1)
+    dd = np.einsum("ij,ij->i", d, d)
+    rho2 = np.maximum(u * u + w_ * w_, 1e-300)
+    # Columns made dimensionless by each vertex's rms reference distance L_i, so that
+    # the conditioning test below means the same at every size.
+    length = np.sqrt(np.bincount(i, weights=dd, minlength=n) / counts)
+    L = length[i]
+    q = dd / (L * L * rho2)
+    phi = np.stack([q * u * u, 2 * q * u * w_, q * w_ * w_, 2 * u / L, 2 * w_ / L], axis=1)
+    y = -2.0 * h / L
     wt = weights[j]
-    gram = np.zeros((n, 5, 5))
-    rhs = np.zeros((n, 5))
-    np.add.at(gram, i, wt[:, None, None] * phi[:, :, None] * phi[:, None, :])
-    np.add.at(rhs, i, wt[:, None] * phi * kappa[:, None])
+    gram = np.empty((n, 5, 5))
+    for a in range(5):
+        for b in range(a, 5):
+            gram[:, a, b] = gram[:, b, a] = np.bincount(i, weights=wt * phi[:, a] * phi[:, b],
+                                                        minlength=n)
+    rhs = np.stack([np.bincount(i, weights=wt * y * phi[:, a], minlength=n) for a in range(5)], 1)
     cond = np.linalg.cond(gram)
     if not np.all(cond < 1e8):
         raise ValueError(
             f"reference points of vertex {int(np.argmax(cond))} do not span enough "
             "directions for a curvature fit; increase scale")
     coef = np.linalg.solve(gram, rhs[..., None])[..., 0]
-    A, B, C = coef[:, 0], coef[:, 1], coef[:, 2]
+    A, B, C = coef[:, 0] / length, coef[:, 1] / length, coef[:, 2] / length
     disc = np.sqrt(0.25 * (A - C) ** 2 + B * B)
     k_max = 0.5 * (A + C) + disc
     k_min = 0.5 * (A + C) - disc
     return k_min, k_max
+
+
+def _mean_edge(v, f):
+    return float(np.linalg.norm(v[f] - v[np.roll(f, -1, axis=1)], axis=-1).mean())
 
 
 class CurvatureStatistics(NamedTuple):
@@ -348,6 +360,12 @@ def roundness_3d(vertices, faces, *, scale: float | None = None) -> float:
     D = 2 R̄ (the diameter of the sphere of radius R̄, eq. 3.3), so the
     default length scale is R̄ / 5; pass ``scale`` to override. 1 for a
     sphere; for an ellipsoid it is the inverse of the mean of k_max·R̄.
+
+    The mesh must resolve the scale: its mean edge length must be at most
+    scale / 2 (about two rings of reference points inside the scale), else
+    a ValueError names the face count to remesh to (e.g. with
+    `granjax.shape.to_mesh`). Marching-cubes meshes of the project's
+    templates are accepted; their accuracy is in docs/descriptors.md.
     """
     v, f = _check_mesh(vertices, faces)
     R, _ = principal_extents(v, f)
@@ -355,6 +373,14 @@ def roundness_3d(vertices, faces, *, scale: float | None = None) -> float:
     s = r_bar / 5.0 if scale is None else scale
     if not s > 0:
         raise ValueError(f"scale must be > 0 (a length) or None, got {scale}")
+    edge = _mean_edge(v, f)
+    if edge > s / 2:
+        need = int(np.ceil(1.1 * f.shape[0] * (2 * edge / s) ** 2 / 100) * 100)  # 10 % margin
+        raise ValueError(
+            f"mesh too coarse for roundness_3d: mean edge length {edge:.4g} > scale/2 = {s / 2:.4g} "
+            f"(scale {s:.4g}{' = R̄/5' if scale is None else ''}); the curvature fit needs about two "
+            f"edge lengths inside the scale. Remesh to about {need} faces or more, e.g. "
+            f"granjax.shape.to_mesh(template, n_faces={need})")
     _, k_max = _principal_curvatures(v, f, s)
     w = _vertex_weights(v, f)
     c_max = np.sum(w * k_max) / np.sum(w)

@@ -151,8 +151,10 @@ def test_ellipsoid_pole_curvatures():
         i = pole(v)
         err.append(np.max(np.abs(np.array([k_min[i], k_max[i]]) / exact - 1)))
     # 2-ring scale ~ 2 edge lengths: second-order bias (ratio ≈ 4 per level).
-    # Measured 2.3e-3 (level 4) and 5.8e-4 (level 5); bounds 1.5× that.
-    assert err[0] < 3.5e-3 and err[1] < 9e-4
+    # Measured 4.3e-3 (level 4) and 1.07e-3 (level 5) with the height-residual fit
+    # (2.3e-3 / 5.8e-4 with the earlier curvature-residual fit, which weighted the
+    # nearest points most and broke on marching-cubes meshes); bounds 1.5× that.
+    assert err[0] < 6.5e-3 and err[1] < 1.6e-3
     assert err[0] / err[1] > 3.5
 
 
@@ -183,6 +185,66 @@ def test_curvature_statistics_of_ellipsoid_are_area_weighted():
     # extreme closed-form normal curvatures of the ellipsoid, c/a² and a/c².
     assert 1.0 / 4 * 1.5 < stats.mean_min < stats.mean_max < 2.0 * 1.5
     assert stats.std_max > 0.05  # an ellipsoid's curvature varies
+
+
+# ----------------------------------------------------------------------------- roundness on marching-cubes meshes
+
+
+@functools.cache
+def _sphere_template():
+    from granjax.shape import sphere
+
+    return sphere(1.0)  # Φ = |x| − 1 sampled at h = r/10, trilinear
+
+
+def test_roundness_of_to_mesh_spheres_is_one():
+    # issue 34 item 5: the project's own meshes (marching cubes of a template's Φ) raised
+    # (the template grid, 3656 faces) or gave 0.938 (2,000 faces) with the earlier fit.
+    from granjax.shape import to_mesh
+
+    t = _sphere_template()
+    for n_faces in (None, 4000, 10000):
+        v, f = to_mesh(t, n_faces)
+        # Measured 0.9889 (3656 faces, the template grid), 0.9896 (4004), 0.9894 (9992):
+        # what is left is the faceting of the trilinear level set itself (cells of r/10,
+        # half the D/10 scale), which biases k_max up. Bound: 2 %, ~1.8× the worst.
+        assert d3.roundness_3d(v, f) == pytest.approx(1.0, abs=0.02), n_faces
+    # The C¹ interpolant has no creases: measured 0.9984 at 9992 faces; bound 0.3 %.
+    v, f = to_mesh(t, 10000, smooth=True)
+    assert d3.roundness_3d(v, f) == pytest.approx(1.0, abs=3e-3)
+
+
+def test_roundness_refuses_a_mesh_too_coarse_and_names_the_face_count():
+    import re
+
+    from granjax.shape import to_mesh
+
+    t = _sphere_template()
+    v, f = to_mesh(t, 2000)
+    with pytest.raises(ValueError, match="too coarse") as err:
+        d3.roundness_3d(v, f)
+    need = int(re.search(r"n_faces=(\d+)", str(err.value)).group(1))
+    # mean edge ≤ scale/2 needs F·(2·edge/scale)² faces (+10 %): 3,500 for a unit sphere
+    assert 3000 <= need <= 4500
+    v, f = to_mesh(t, need)  # the advice works: within the tolerance of the test above
+    assert d3.roundness_3d(v, f) == pytest.approx(1.0, abs=0.02)
+    # an icosphere at level 3 (edge 0.15 r > R̄/10) is refused too; level 4 passes (above)
+    with pytest.raises(ValueError, match="too coarse"):
+        d3.roundness_3d(*icosphere(3))
+
+
+def test_roundness_of_to_mesh_ellipsoid_matches_icosphere():
+    from granjax.shape import ellipsoid, to_mesh
+
+    ref = d3.roundness_3d(*ellipsoid_mesh(2.0, 1.5, 1.0, 4))
+    # the icosphere value converges: 0.69596 at level 4, 0.69610 at level 5 (2e-4 apart)
+    assert ref == pytest.approx(0.696, abs=5e-4)
+    t = ellipsoid(2.0, 1.5, 1.0)
+    for n_faces in (None, 10000):
+        v, f = to_mesh(t, n_faces)
+        # measured 0.6942 (3844 faces, the template grid) and 0.6947 (10000): within
+        # 0.27 % of the icosphere value; bound 0.6 %
+        assert d3.roundness_3d(v, f) == pytest.approx(ref, rel=6e-3), n_faces
 
 
 # ----------------------------------------------------------------------------- extents, convexity
