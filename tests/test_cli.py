@@ -45,7 +45,7 @@ class WalkConfig:
     stop_at: int | None = param(None, ge=0)
     sleep: float = param(0.0, ge=0)
 
-@register_job("toy_walk", schema=WalkConfig)
+@register_job("toy_walk", schema=WalkConfig, resume_keys=("stop_at", "sleep"))
 def walk(cfg, run, progress):
     """Random walk with a checkpoint every step."""
     state = {"x": jnp.zeros(3), "key": jax.random.key(cfg.seed), "step": 0}
@@ -89,7 +89,11 @@ def test_run_without_arguments_uses_quickstart_env(tmp_path, monkeypatch, capsys
     out = tmp_path / "runs"
     assert main(["run", "--out", str(out), "--quiet"]) == 0
     path = only_run(out)
-    assert capsys.readouterr().out.strip() == str(path)
+    lines = capsys.readouterr().out.strip().splitlines()
+    # the summary, then the run folder as the last line
+    assert lines[-1] == str(path)
+    assert lines[0].startswith("shapes: complete in ")
+    assert "  pictures: plots/ (shapes_2d.png)" in lines and "  results.json: shapes, n_shapes" in lines
     run = load_run(path)
     assert run.status == "complete" and run.record["config_file"] == str(cfg)
     assert run.config["job"] == "shapes" and run.config["shapes"][0]["params"]["radius"] == 0.5
@@ -203,12 +207,19 @@ def test_set_overrides_reach_the_job(tmp_path):
     (["--set", "density=-1"], ["--set density=-1", "key 'density'", "out of range", "(0, inf) kg/m^d"]),
     (["--set", "shapes.0.kind=hexagon"], ["key 'shapes[0].kind'", "not one of the choices"]),
     (["--set", "shapes.0.params.radius=oops"], ["key 'shapes[0].params.radius'", "must be a number"]),
-    (["--set", "shapes.0.params.radius=-1"], ["key 'shapes[0].params'", "disk rejected its params",
-                                             "radius must be > 0"]),
-    (["--set", "shapes.0.params.colour=1"], ["key 'shapes[0].params'", "do not fit disk", "colour"]),
+    # errors the job's own check finds (building the shape) name the override too, not the file
+    (["--set", "shapes.0.params.radius=-1"], ["--set shapes.0.params.radius=-1: key 'shapes[0].params'",
+                                             "disk rejected its params", "radius must be > 0"]),
+    (["--set", "shapes.0.params.colour=1"], ["--set shapes.0.params.colour=1: key 'shapes[0].params'",
+                                             "do not fit disk", "colour"]),
     (["--set", "job=nojob"], ["--set job=nojob", "unknown job 'nojob'", "shapes", "rca_sweep"]),
+    # a config never imports a module by itself: plug-ins are opted in
     (["--set", "job=no_such_module:job"], ["--set job=no_such_module:job", "cannot load job 'no_such_module:job'",
-                                           "No module named 'no_such_module'"]),
+                                           "not an opted-in plug-in", "--plugin no_such_module",
+                                           "GRANJAX_PLUGINS=no_such_module"]),
+    (["--plugin", "no_such_module", "--set", "job=no_such_module:job"],
+     ["cannot import plug-in module 'no_such_module'", "No module named 'no_such_module'"]),
+    (["--set", "vtk=maybe"], ["--set vtk=maybe: key 'vtk'", "must be true or false"]),
     (["--set", "job=granjax.jobs.packing:check"], ["neither a JobSpec nor a function decorated"]),
     (["--set", "shaeps=1"], ["unknown key", "did you mean 'shapes'"]),
 ])
@@ -222,6 +233,8 @@ def test_config_errors_exit_2_and_write_nothing(tmp_path, capsys, args, fragment
     for frag in fragments:
         assert frag in err, err
     assert not out.exists()
+    if "--set" in args:  # blamed on the override, never on the file it overrides
+        assert f"{cfg}:" not in err, err
 
 
 def test_list_and_defaults(capsys, tmp_path):
@@ -247,7 +260,10 @@ def test_interrupt_marks_record_and_resume_equals_uninterrupted(tmp_path, toy_mo
     cfg.write_text("job: toy_walk\nseed: 11\nsteps: 8\n")
     out = tmp_path / "runs"
     assert main(["run", str(cfg), "--out", str(out), "--name", "full", "--quiet"]) == 0
+    capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(out), "--name", "cut", "--quiet", "--set", "stop_at=5"]) == 130
+    assert (f"its last checkpoint (ckpt_0000000005.npz) is kept: continue with granjax run --resume {out / 'cut'}"
+            in capsys.readouterr().err)
     cut = load_run(out / "cut")
     assert cut.status == "interrupted" and cut.record["error"] == "KeyboardInterrupt"
     assert cut.record["last_checkpoint"] == "ckpt_0000000005.npz"
@@ -258,7 +274,13 @@ def test_interrupt_marks_record_and_resume_equals_uninterrupted(tmp_path, toy_mo
     assert done.status == "complete" and len(done.record["resumes"]) == 1
     assert done.results == full.results and done.results["steps"] == 8
     np.testing.assert_array_equal(done.arrays["final"]["x"], full.arrays["final"]["x"])  # bit-identical
-    assert done.config["stop_at"] is None
+    assert done.config["stop_at"] is None and done.record["resume_overrides"] == ["stop_at=null"]
+    # two sessions; the run's wall time is their sum (not the time since the first start)
+    sessions = done.record["sessions"]
+    assert [x["status"] for x in sessions] == ["interrupted", "complete"]
+    assert done.record["wall_s"] == pytest.approx(sum(x["wall_s"] for x in sessions), rel=1e-12)
+    assert done.record["last_checkpoint"] == "ckpt_0000000008.npz"
+    assert (out / "cut" / "checkpoints" / done.record["last_checkpoint"]).is_file()
 
 
 def test_sigterm_kill_then_resume(tmp_path, toy_module):
@@ -267,7 +289,7 @@ def test_sigterm_kill_then_resume(tmp_path, toy_module):
     cfg.write_text("job: granjax_toy_walk:walk\nseed: 3\nsteps: 40\nsleep: 0.05\n")
     out = tmp_path / "runs"
     # the child runs in float64 like this test session, so its checkpoint fits our template
-    env = {**os.environ, "JAX_ENABLE_X64": "1",
+    env = {**os.environ, "JAX_ENABLE_X64": "1", "GRANJAX_PLUGINS": "granjax_toy_walk",
            "PYTHONPATH": os.pathsep.join([str(toy_module), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen([sys.executable, "-m", "granjax.cli", "run", str(cfg), "--out", str(out),
                              "--name", "killed", "--quiet"], env=env, stderr=subprocess.PIPE)
@@ -279,6 +301,9 @@ def test_sigterm_kill_then_resume(tmp_path, toy_module):
     assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()
     rec = json.loads((out / "killed" / "record.json").read_text())
     assert rec["status"] == "interrupted" and rec["error"] == "SIGTERM"
+    # the record names the newest checkpoint, and it exists
+    newest = sorted(p.name for p in ckpts.glob("ckpt_*.npz"))[-1]
+    assert rec["last_checkpoint"] == newest and (ckpts / newest).is_file()
     cfg_full = tmp_path / "walk_full.yaml"
     cfg_full.write_text("job: granjax_toy_walk:walk\nseed: 3\nsteps: 40\n")
     assert main(["run", str(cfg_full), "--out", str(out), "--name", "ref", "--quiet"]) == 0
@@ -318,3 +343,142 @@ def test_progress_line_format():
     quiet = io.StringIO()
     Progress("pack", stream=quiet, enabled=False)(1, 2)
     assert quiet.getvalue() == ""
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_resume_refuses_a_set_that_changes_the_run(tmp_path, toy_module, capsys):
+    """`--resume RUN --set ...` may change only the job's resume_keys: a changed seed (or steps)
+    would make the checkpoints and results disagree with config.yaml; refused, nothing written."""
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: toy_walk\nseed: 11\nsteps: 8\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--name", "cut", "--quiet", "--set", "stop_at=3"]) == 130
+    before = _snapshot(out / "cut")
+    capsys.readouterr()
+    for bad, key in (("seed=12", "seed"), ("steps=9", "steps")):
+        assert main(["run", "--resume", str(out / "cut"), "--set", bad, "--set", "stop_at=null", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"--set {bad}: key '{key}': a resume continues the stored run" in err, err
+        assert "resume of job 'toy_walk' may change: stop_at, sleep" in err
+        assert f"granjax run {out / 'cut' / 'config.yaml'} --set {bad} --set stop_at=null" in err
+        assert _snapshot(out / "cut") == before  # config, record, checkpoints untouched
+    # an override that sets the stored value changes nothing, so it is no change
+    assert main(["run", "--resume", str(out / "cut"), "--set", "seed=11", "--set", "stop_at=null",
+                 "--quiet"]) == 0
+    assert load_run(out / "cut").results["steps"] == 8
+
+
+def test_resume_of_a_finished_run_recomputes_nothing(tmp_path, toy_module, capsys):
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: toy_walk\nseed: 2\nsteps: 4\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--name", "done", "--quiet"]) == 0
+    before = _snapshot(out / "done")
+    capsys.readouterr()
+    assert main(["run", "--resume", str(out / "done"), "--quiet"]) == 0
+    io = capsys.readouterr()
+    assert f"{out / 'done'} is already complete" in io.err and "nothing was recomputed" in io.err
+    assert io.out.strip().splitlines()[-1] == str(out / "done")  # its summary again
+    assert _snapshot(out / "done") == before  # not one byte changed (record.json included)
+    # even with an override: a finished run is not re-entered
+    assert main(["run", "--resume", str(out / "done"), "--set", "steps=9", "--quiet"]) == 0
+    assert _snapshot(out / "done") == before
+
+
+def test_interrupt_before_any_checkpoint_says_so(tmp_path, toy_module, capsys):
+    cfg = tmp_path / "walk.yaml"
+    cfg.write_text("job: toy_walk\nseed: 2\nsteps: 4\nstop_at: 0\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--name", "early", "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert "no checkpoint had been written yet" in err and "is kept" not in err
+    assert load_run(out / "early").record["last_checkpoint"] is None
+
+
+def test_run_help_examples_are_valid(capsys):
+    """Every `--set KEY=VALUE` shown by `granjax run --help` is a valid override of the quickstart."""
+    import re
+    from granjax.jobs import resolve_config
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    sets = [s for s in re.findall(r"--set (\S+=\S+)", text) if not s.startswith("KEY=")]
+    assert "setup.max_steps=20000" in sets and "seeds=[0,1]" in sets
+    job, _, cfg = resolve_config(REPO / "configs" / "quickstart.yaml", sets)
+    assert job == "packing" and cfg.setup.max_steps == 20000 and cfg.seeds == (0, 1)
+    assert "3 not at rest" in text and "130 interrupted" in text
+
+
+def test_list_shows_every_job_with_its_configs(capsys, monkeypatch):
+    from granjax.jobs import BUILTIN_JOBS
+
+    monkeypatch.chdir(REPO)
+    assert main(["list"]) == 0
+    text = capsys.readouterr().out
+    listed, configs, current = {}, {}, None
+    for line in text.splitlines():
+        if line.strip().startswith("configs:"):
+            configs[current] = line.split("configs:", 1)[1].strip().split(", ")
+        else:
+            current, doc = line.split("  ", 1)
+            listed[current.strip()] = doc.strip()
+    assert {k: listed[k] for k in BUILTIN_JOBS} == {name: b.doc for name, b in BUILTIN_JOBS.items()}
+    from granjax.jobs.registry import _REGISTRY
+    assert set(listed) == set(BUILTIN_JOBS) | set(_REGISTRY)  # and the jobs registered in this process
+    # every config of configs/ is listed under the job it names
+    expected = {}
+    for path in sorted((REPO / "configs").glob("*.yaml")):
+        expected.setdefault(read_yaml(path)["job"], []).append(path.name)
+    assert configs == expected and len(configs) == len(BUILTIN_JOBS)
+
+
+_PROBE = """
+import json, sys
+from granjax.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "jax": "jax" in sys.modules}))
+"""
+
+
+@pytest.mark.parametrize("text, fragments", [
+    (b"job: packing\nseeds: [0\n", ["not valid YAML"]),
+    (b"job: pakcing\n", ["unknown job 'pakcing'", "packing"]),
+    (b"job: packing\nseeds: [0]\nseeds: [1]\n", ["duplicate key at line 3"]),
+    (b"job: packing\n# caf\xe9\n", ["not UTF-8 text: byte 0xe9 at line 2"]),
+    (b"job: mymod_not_imported:job\n", ["not an opted-in plug-in"]),
+])
+def test_config_errors_are_answered_before_jax_is_imported(tmp_path, text, fragments):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_bytes(text)
+    proc = subprocess.run([sys.executable, "-c", _PROBE, "run", str(cfg), "--out", str(tmp_path / "runs")],
+                          capture_output=True, text=True, timeout=120)
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res == {"code": 2, "jax": False}, proc.stderr
+    for frag in fragments:
+        assert frag in proc.stderr, proc.stderr
+    assert str(cfg) in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_config_does_not_import_a_module_unless_opted_in(tmp_path, monkeypatch, capsys):
+    mod = tmp_path / "mods"
+    mod.mkdir()
+    (mod / "granjax_side_effect.py").write_text(
+        "open(__file__ + '.imported', 'w').close()\n" + TOY.replace("toy_walk", "toy_side"))
+    monkeypatch.syspath_prepend(str(mod))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("job: granjax_side_effect:walk\nsteps: 2\n")
+    out = tmp_path / "runs"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 2
+    assert "not an opted-in plug-in" in capsys.readouterr().err
+    assert not (mod / "granjax_side_effect.py.imported").exists()  # never imported
+    assert "granjax_side_effect" not in sys.modules
+    # opted in: imported, and its registered job is known by name too
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--plugin", "granjax_side_effect"]) == 0
+    assert (mod / "granjax_side_effect.py.imported").exists()
+    cfg.write_text("job: toy_side\nsteps: 2\n")
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0

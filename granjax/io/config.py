@@ -31,7 +31,8 @@ Accepted types: bool, int, float, str, ``Literal[...]``, ``X | None``,
 ``tuple[X, ...]``, ``tuple[X, Y]``, ``dict[str, X]``, nested dataclasses and
 ``Any``. Numbers written like ``1e11`` (which YAML 1.1 reads as a string) are
 accepted for int/float fields; an int field accepts an integral float.
-Range / choice metadata on a tuple field applies to each element.
+Range / choice metadata on a tuple field applies to each element; ``unique`` refuses
+a repeated element. A number that is NaN or ±inf is refused (``.inf`` is no size).
 """
 
 from __future__ import annotations
@@ -58,8 +59,10 @@ __all__ = [
 def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
           ge: float | None = None, gt: float | None = None, le: float | None = None,
           lt: float | None = None, choices: Iterable[Any] | None = None, unit: str = "",
-          help: str = "", exclude: Iterable[str] = ()) -> Any:
+          help: str = "", exclude: Iterable[str] = (), unique: bool = False) -> Any:
     """A dataclass field with validation metadata (range bounds, choices, unit, help text).
+
+    ``unique``: for a tuple / list field, no value may appear twice (e.g. a job's seeds).
 
     ``exclude``: for a field whose type is a dataclass (a section), the names of
     that dataclass's fields that are not config keys here (the job sets them;
@@ -67,7 +70,8 @@ def param(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclas
     nor described).
     """
     meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "unit": unit, "help": help,
-            "choices": None if choices is None else tuple(choices), "exclude": tuple(exclude)}
+            "choices": None if choices is None else tuple(choices), "exclude": tuple(exclude),
+            "unique": bool(unique)}
     if default is not dataclasses.MISSING and default_factory is not dataclasses.MISSING:
         raise ValueError("param(): give default or default_factory, not both")
     if default_factory is not dataclasses.MISSING:
@@ -102,16 +106,30 @@ def check_fields(obj) -> None:
     For the ``__post_init__`` of a parameter dataclass, so that the range written
     on a field is the one both the config loader and direct construction apply.
     None passes (for ``X | None`` fields); each element of a tuple or list is
-    checked. Raises ``ValueError("Class.field = value: expected > 0")``.
+    checked; a ``unique`` field must not repeat a value. Raises
+    ``ValueError("Class.field = value: expected > 0")``.
     """
     for f in dataclasses.fields(obj):
         meta = f.metadata
-        if not meta or not _expected(meta):
+        if not meta:
             continue
         value = getattr(obj, f.name)
         items = value if isinstance(value, (tuple, list)) else (value,)
-        if any(v is not None and _outside(v, meta) for v in items):
+        if _expected(meta) and any(v is not None and _outside(v, meta) for v in items):
             raise ValueError(f"{type(obj).__name__}.{f.name} = {value!r}: expected {_expected(meta)}")
+        if meta.get("unique") and (dup := _duplicate(items)) is not None:
+            raise ValueError(f"{type(obj).__name__}.{f.name} = {value!r}: {dup!r} appears twice "
+                             "(expected distinct values)")
+
+
+def _duplicate(items):
+    """The first value that appears twice in ``items`` (None if none does)."""
+    seen = []
+    for v in items:
+        if v in seen:
+            return v
+        seen.append(v)
+    return None
 
 
 # --------------------------------------------------------------------------- validation
@@ -147,10 +165,15 @@ class _Ctx:
 
     def fail(self, path: tuple, message: str, allowed: str = "") -> ConfigError:
         src = self.source
-        for n in range(len(path), 0, -1):
-            if path[:n] in self.sources:
-                src = self.sources[path[:n]]
+        key = tuple(str(p) for p in path)
+        for n in range(len(key), 0, -1):  # the override that wrote this key or a section above it
+            if key[:n] in self.sources:
+                src = self.sources[key[:n]]
                 break
+        else:  # or, for a section's error (a cross-field rule), an override inside the section
+            below = [s for k, s in self.sources.items() if key and k[:len(key)] == key]
+            if below:
+                src = below[-1]
         return ConfigError(message, key=_key(path), source=src, allowed=allowed)
 
 
@@ -205,6 +228,9 @@ def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx, base: Any = None)
         else:
             elem = args[0] if args else Any
             items = [_convert(elem, v, meta, path + (i,), ctx) for i, v in enumerate(value)]
+        if meta.get("unique") and (dup := _duplicate(items)) is not None:
+            k = [i for i, v in enumerate(items) if v == dup]
+            raise ctx.fail(path, f"{dup!r} appears twice (entries {k[0]} and {k[1]})", "distinct values")
         return tuple(items) if origin is tuple else items
     if origin is dict:
         if not isinstance(value, Mapping):
@@ -229,6 +255,9 @@ def _convert(tp, value, meta: Mapping, path: tuple, ctx: _Ctx, base: Any = None)
                            (_range_text(meta) + unit).strip() or tp.__name__)
         if isinstance(v, float) and math.isnan(v):
             raise ctx.fail(path, "must not be NaN", (_range_text(meta) + unit).strip())
+        if isinstance(v, float) and math.isinf(v):  # no config value is meant to be infinite
+            raise ctx.fail(path, f"value {value!r} is not finite",
+                           ("finite, " + (_range_text(meta) + unit).strip()).rstrip(", "))
         if tp is int:
             if isinstance(v, float):
                 if not v.is_integer():
@@ -326,7 +355,8 @@ def validate_value(tp, value, *, key: str, source: str = "", **meta):
     Raises ConfigError naming ``key`` and ``source``; TypeError if ``tp`` is not a
     supported config type.
     """
-    full = {"ge": None, "gt": None, "le": None, "lt": None, "choices": None, "unit": "", "exclude": (), **meta}
+    full = {"ge": None, "gt": None, "le": None, "lt": None, "choices": None, "unit": "", "exclude": (),
+            "unique": False, **meta}
     return _convert(tp, value, full, (key,), _Ctx(source, {}))
 
 

@@ -50,11 +50,23 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 
 
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML file into a dict; an empty file is {}. Raises ConfigError on bad YAML."""
+    """Read a YAML file (UTF-8) into a dict; an empty file is {}.
+
+    Raises ConfigError on a missing file, a folder, text that is not UTF-8 (naming the
+    line and byte) and bad YAML.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError("is a folder, not a config file", source=str(path))
     if not path.is_file():
         raise ConfigError("config file not found", source=str(path))
-    text = path.read_text()
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw[:err.start].count(b"\n") + 1
+        raise ConfigError(f"not UTF-8 text: byte 0x{raw[err.start]:02x} at line {line} (offset "
+                          f"{err.start}); save the config as UTF-8", source=str(path)) from None
     try:
         loader = _UniqueKeyLoader(text)
         loader.name = str(path)

@@ -14,8 +14,9 @@ module                       job(s)
 `granjax.jobs.rca_sweep`     ``rca_sweep``: GA clones over the (R, C, A) grid (§5.1, fig 5.3)
 `granjax.jobs.rca_packing_sweep`  ``rca_packing_sweep``: φ, Z maps over (R, C, A) (fig 5.5)
 `granjax.jobs.ellipse_validation` ``ellipse_validation``: φ, Z of ellipses vs A (fig 5.8)
-`granjax.jobs.registry`      `JobSpec`, `register_job`, `get_job`, `list_jobs`, `BUILTIN_JOBS`
-`granjax.jobs.runner`        `run_config` (run folder, record, status, signals, resume), `Progress`
+`granjax.jobs.registry`      `JobSpec`, `register_job`, `get_job`, `list_jobs`, `BUILTIN_JOBS`, plug-ins
+`granjax.jobs.runner`        `run_config` (run folder, record, status, signals, resume), `Progress`,
+                             `summary_lines`, `fault_point`
 ===========================  ==============================================================
 
 A job of your own::
@@ -23,13 +24,17 @@ A job of your own::
     @register_job("mine", schema=MyConfig)
     def mine(config, run, progress): ...
 
-or, without registering it first, ``job: package.module:function`` in the config.
+and ``job: mine`` (or ``job: package.module:function``) in a config, with the module
+opted in: ``granjax run --plugin package.module CONFIG`` or ``$GRANJAX_PLUGINS``.
 """
 
-from granjax.jobs.registry import BUILTIN_JOBS, JobSpec, get_job, list_jobs, register_job
-from granjax.jobs.runner import QUICKSTART_ENV, Progress, default_config_path, resolve_config, run_config
+from granjax.jobs.registry import (BUILTIN_JOBS, PLUGINS_ENV, JobSpec, get_job, list_jobs, load_plugins,
+                                   register_job)
+from granjax.jobs.runner import (EXIT_CODES, QUICKSTART_ENV, Progress, RunFinished, default_config_path,
+                                 fault_point, resolve_config, run_config, summary_lines)
 
 __all__ = [
-    "BUILTIN_JOBS", "JobSpec", "Progress", "QUICKSTART_ENV", "default_config_path", "get_job",
-    "list_jobs", "register_job", "resolve_config", "run_config",
+    "BUILTIN_JOBS", "EXIT_CODES", "JobSpec", "PLUGINS_ENV", "Progress", "QUICKSTART_ENV", "RunFinished",
+    "default_config_path", "fault_point", "get_job", "list_jobs", "load_plugins", "register_job",
+    "resolve_config", "run_config", "summary_lines",
 ]

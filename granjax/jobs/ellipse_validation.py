@@ -33,7 +33,7 @@ class EllipseValidationConfig:
     area: float = param(6.0, gt=0, unit="m^2", help="grain area (Table 5.1)")
     n_grains: int = param(900, ge=2)
     n_nodes: int = param(64, ge=8, help="surface nodes per grain")
-    seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0)
+    seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0, unique=True)
     setup: Pluviation = param(default_factory=lambda: Pluviation(mu=0.0), exclude=("dim",),
                               help="granjax.packing.Pluviation (2D; frictionless by default)")
     rve_diameter: float = param(50.0, gt=0, unit="m")
@@ -76,7 +76,8 @@ def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str,
                               _d - 1, total, f"A={_A} seed {_s}: step {i['steps']}, KE {i['ke']:.3g}"))
             m = pk.measure(rve_diameter=cfg.rve_diameter)
             rows[key] = {**m, "A": A, "seed": seed, "steps": pk.steps,
-                         "reached_rest": pk.reached_rest, "wall_s": pk.wall_time_s}
+                         "reached_rest": pk.reached_rest, "status": "at_rest" if pk.reached_rest
+                         else "not_at_rest", "wall_s": pk.wall_time_s}
             run.write_results({"rows": rows})
             progress(done, total, f"A={A} seed {seed}: φ={m['phi']:.3f}, Z={m['Z']:.2f}")
     table = []
@@ -89,7 +90,11 @@ def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str,
                       "Z_std": float(z.std(ddof=1)) if len(z) > 1 else 0.0,
                       "all_at_rest": all(r["reached_rest"] for r in sel)})
     _plot(run, table)
-    return {"rows": rows, "table": table}
+    moving = sorted(k for k, r in rows.items() if not r["reached_rest"])
+    return {"rows": rows, "table": table, "all_at_rest": not moving,
+            "warnings": [f"{len(moving)} packing(s) did not reach rest within setup.max_steps = "
+                         f"{cfg.setup.max_steps} (A/seed {', '.join(moving[:6])}): their φ and Z are of "
+                         "grains still moving"] if moving else []}
 
 
 def _plot(run, table) -> None:

@@ -45,7 +45,7 @@ class RCAPackingConfig:
     shapes_per_packing: int = param(10, ge=1, help="distinct clones per packing (§5.3: 10)")
     min_shapes: int = param(10, ge=1, help="skip points with fewer successful clones")
     grains_per_shape: int = param(90, ge=1, help="grains of each clone per packing (§5.3: 90)")
-    seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0, help="one packing per seed (§5.3: 5)")
+    seeds: tuple[int, ...] = param((0, 1, 2, 3, 4), ge=0, unique=True, help="one packing per seed (§5.3: 5)")
     area: float = param(6.0, gt=0, unit="m^2", help="grain area (Table 5.1)")
     n_nodes: int = param(64, ge=8, help="surface nodes per grain template")
     density: float = param(2650.0, gt=0, unit="kg/m^2")
@@ -168,8 +168,13 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     run.save_arrays("maps", R=Rs, C=Cs, A=As, phi=phi, Z=z)
     run.plots_dir.mkdir(parents=True, exist_ok=True)
     plot_maps(run.plots_dir / "phi_Z_maps.png", (Rs, Cs, As), phi, z)
+    moving = [f"{r['point']}/{r['seed']}" for r in rows if not r["reached_rest"]]
     return {"rows": rows, "points": summary, "n_points_packed": len(summary),
-            "n_points_skipped": n_too_few, "n_points_left_out": len(groups) - n_too_few - len(usable)}
+            "n_points_skipped": n_too_few, "n_points_left_out": len(groups) - n_too_few - len(usable),
+            "all_at_rest": not moving,
+            "warnings": [f"{len(moving)} packing(s) did not reach rest within setup.max_steps = "
+                         f"{cfg.setup.max_steps} (point/seed {', '.join(moving[:4])}): their φ and Z are of "
+                         "grains still moving"] if moving else []}
 
 
 RCA_PACKING_JOB = JobSpec(name="rca_packing_sweep", func=rca_packing_sweep, schema=RCAPackingConfig,

@@ -27,9 +27,13 @@ when k_n is raised further; see docs/validation.md) and allows a time step
 Checkpoint and resume (X3): the run is split into segments of
 ``checkpoint_every`` steps; after each, ``on_checkpoint(PluviationCheckpoint)``
 receives the state, the contact list (with its tangential history and
-capacities) and the step count. `pluviate(..., resume=checkpoint)` continues
+capacities), the step count, whether rest was reached (and then the contact
+forces of the last step, which the measures use), the kinetic-energy history
+and the simulated wall time so far. `pluviate(..., resume=checkpoint)` continues
 from one and reaches exactly the same state as an uninterrupted run: both
-rebuild the contact list at every segment start with the same capacities.
+rebuild the contact list at every segment start with the same capacities. A
+checkpoint taken at rest resumes to the same `Packing` without another step
+(same forces, φ, Z, steps, and the whole ``ke_history``).
 """
 
 from __future__ import annotations
@@ -106,6 +110,14 @@ class PluviationCheckpoint:
     contacts: dem.Contacts
     steps: jnp.ndarray
     """[] int, steps done."""
+    reached_rest: jnp.ndarray = struct.field(default_factory=lambda: np.asarray(False))
+    """[] bool: the run was at rest at this checkpoint (a resume takes no further step)."""
+    ke_history: jnp.ndarray = struct.field(default_factory=lambda: np.zeros(0))
+    """[steps] kinetic energy after every step so far, J."""
+    wall_s: jnp.ndarray = struct.field(default_factory=lambda: np.asarray(0.0))
+    """[] wall time of the simulation so far (all sessions), s."""
+    forces: dem.ContactForces | None = None
+    """at rest: the contact forces of the last step (what `Packing.forces` holds); else None."""
     capacities: dem.Capacities = struct.field(pytree_node=False, default=dem.Capacities())
     """the contact list's buffer sizes at the checkpoint (a resumed run starts with them)."""
 
@@ -246,9 +258,11 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
       counts: [T] number of grains of each shape (e.g. 90 each for 10 shapes).
       seed: seeds positions-to-shape assignment, orientations and velocities (P4).
       setup: `Pluviation` parameters (default: Table 5.1).
-      resume: a checkpoint from an earlier call with the same arguments.
-      on_checkpoint: called after every ``checkpoint_every`` steps.
-      progress: called after every chunk with the engine's progress dict (+ "max_steps").
+      resume: a checkpoint from an earlier call with the same arguments (one taken at rest
+        gives the same `Packing` without another step).
+      on_checkpoint: called after every ``checkpoint_every`` steps, and at rest.
+      progress: called after every chunk with the engine's progress dict (+ "max_steps",
+        "ke_threshold", "unbalanced_threshold": the rest criteria).
     """
     setup = Pluviation() if setup is None else setup
     x, orientation, v, template, box = gas_state(templates, counts, setup, seed=seed)
@@ -263,6 +277,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     else:
         state, contacts = resume.state, resume.contacts
         steps = int(resume.steps)
+        if steps > setup.max_steps:
+            raise ValueError(f"the checkpoint is at step {steps}, past max_steps = {setup.max_steps}")
         c = resume.capacities  # (0: not recorded, sized again)
         capacities = c.replace(cover=c.cover or None, blocks=c.blocks or None,
                                walls=c.walls or None, wall_nodes=c.wall_nodes or None)
@@ -276,9 +292,11 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
     broad_phase = dem.BroadPhase(templates, skin=skin, capacities=capacities,
                                  domain=(box[0], box[1]), verbose=verbose)
     t0 = time.perf_counter()
+    wall_before = 0.0 if resume is None else float(resume.wall_s)
     chunk_times: list[float] = []
-    ke_hist: list[float] = []
-    reached = False
+    ke_hist: list[float] = [] if resume is None else np.asarray(resume.ke_history).tolist()
+    reached = False if resume is None else bool(resume.reached_rest)
+    forces = None if resume is None else resume.forces
     while steps < setup.max_steps and not reached:
         n = min(setup.checkpoint_every, setup.max_steps - steps)
         last = [time.perf_counter()]
@@ -288,7 +306,8 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
             chunk_times.append(now - last[0])
             last[0] = now
             if progress is not None:
-                progress({**info, "steps": _base + info["steps"], "max_steps": setup.max_steps})
+                progress({**info, "steps": _base + info["steps"], "max_steps": setup.max_steps,
+                          "ke_threshold": ke_threshold, "unbalanced_threshold": setup.unbalanced})
 
         state, contacts, info = dem.run(
             state, templates, params, contacts=contacts, n_steps=n,
@@ -296,18 +315,21 @@ def pluviate(templates, counts, *, seed: int, setup: Pluviation | None = None,
             chunk=setup.chunk, broad_phase=broad_phase, progress=report, verbose=verbose)
         steps += info.steps
         ke_hist.extend(info.ke_history)
-        reached = info.reached_rest
+        reached = info.status is dem.RunStatus.AT_REST
+        # At rest the driver returns its last step's forces at this state (no extra compile).
+        forces = info.forces if reached else None
         if on_checkpoint is not None:
-            on_checkpoint(PluviationCheckpoint(state=state, contacts=contacts,
-                                               steps=jnp.asarray(steps),
-                                               capacities=contacts.capacities))
+            on_checkpoint(PluviationCheckpoint(
+                state=state, contacts=contacts, steps=jnp.asarray(steps),
+                reached_rest=np.asarray(reached), ke_history=np.asarray(ke_hist, dtype=np.float64),
+                wall_s=np.asarray(wall_before + time.perf_counter() - t0, dtype=np.float64),
+                forces=forces, capacities=contacts.capacities))
     # Compile time is not separable inside the driver; estimate it as the first
     # chunk's time minus the second's (same code, similar physics: both in free fall);
     # ≈ 0 when the chunk was already compiled (a later seed of the same job).
     compile_s = max(0.0, chunk_times[0] - chunk_times[1]) if len(chunk_times) > 1 else float("nan")
-    # At rest the driver returns its last step's forces at this state (no extra compile).
-    forces = info.forces if reached and info.forces is not None else dem.contact_forces(
-        state, contacts, templates, params)
+    if forces is None:  # not at rest (or a checkpoint at rest from before forces were kept)
+        forces = dem.contact_forces(state, contacts, templates, params)
     return Packing(state=state, contacts=contacts, templates=templates, params=params, box=box,
-                   steps=steps, reached_rest=reached, wall_time_s=time.perf_counter() - t0,
+                   steps=steps, reached_rest=reached, wall_time_s=wall_before + time.perf_counter() - t0,
                    compile_time_s=compile_s, ke_history=np.asarray(ke_hist), forces=forces)

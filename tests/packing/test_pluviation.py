@@ -200,14 +200,21 @@ def test_job_checkpoint_file_round_trip_resumes_exactly(tmp_path, resumable):
     cfg, tpl, setup, (full, _), saved = resumable
     run = RunFolder(tmp_path)
     run.checkpoint_dir.mkdir(parents=True)
-    J.save_seed_checkpoint(run, 0, saved[0])  # the one at 300 steps
-    ck = J.load_seed_checkpoint(run, 0, J.checkpoint_template(tpl, cfg, setup))
+    J.save_seed_checkpoint(run, 1, saved[0], cfg)  # the one at 300 steps
+    ck = J.load_seed_checkpoint(run, 1, tpl, cfg, setup)
     assert int(ck.steps) == 300 and ck.capacities == saved[0].capacities
+    assert not bool(ck.reached_rest) and ck.forces is None
+    # the kinetic energy of every step so far, and the simulation's wall time, travel with it
+    np.testing.assert_array_equal(np.asarray(ck.ke_history), np.asarray(saved[0].ke_history))
+    assert ck.ke_history.shape == (300,) and float(ck.wall_s) == float(saved[0].wall_s) > 0
     # the file holds the checkpoint exactly (no rounding, no dropped history)
     _assert_same_state((ck.state, ck.contacts), (saved[0].state, saved[0].contacts))
     resumed = pluviate(tpl, [6, 6], seed=1, setup=setup, resume=ck)
     assert resumed.steps == 900
     _assert_same_state((resumed.state, resumed.contacts), (full.state, full.contacts))
+    # the resumed run's history is the whole run's, and its wall time includes the first part
+    np.testing.assert_array_equal(resumed.ke_history, full.ke_history)
+    assert resumed.wall_time_s > float(ck.wall_s)
 
 
 @pytest.mark.slow
