@@ -189,3 +189,57 @@ def test_excluded_section_fields_are_no_config_keys(tmp_path):
     listing = describe(Study)
     assert "dim" not in listing
     assert "damping: float = 0.5  [[0, 1)]" in listing  # the section's default, the field's range
+
+
+def test_files_that_are_not_configs_are_clear_errors(tmp_path):
+    p = tmp_path / "latin1.yaml"
+    p.write_bytes(b"seed: 1\n# caf\xe9 au lait\n")
+    with pytest.raises(ConfigError) as info:
+        read_yaml(p)
+    assert str(info.value) == (f"{p}: not UTF-8 text: byte 0xe9 at line 2 (offset 13); "
+                               "save the config as UTF-8")
+    with pytest.raises(ConfigError, match="is a folder, not a config file"):
+        read_yaml(tmp_path)
+
+
+@pytest.mark.parametrize("text, key, fragments", [
+    ("box: {width: .inf}", "box.width", ["value inf is not finite", "finite, (0, inf) m"]),
+    ("restitution: -.inf", "restitution", ["not finite"]),
+    ("gravity: [0, .inf]", "gravity[1]", ["not finite"]),
+])
+def test_infinite_numbers_are_refused(tmp_path, text, key, fragments):
+    with pytest.raises(ConfigError) as info:
+        load_config(write(tmp_path, text), Pack)
+    assert info.value.key == key
+    for frag in fragments:
+        assert frag in str(info.value)
+
+
+@dataclass(frozen=True)
+class Seeded:
+    seeds: tuple[int, ...] = param((0,), ge=0, unique=True)
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+def test_unique_fields_refuse_a_repeated_value(tmp_path):
+    assert load_config(write(tmp_path, "seeds: [0, 2, 1]"), Seeded).seeds == (0, 2, 1)
+    with pytest.raises(ConfigError) as info:
+        load_config(write(tmp_path, "seeds: [0, 2, 0]"), Seeded)
+    assert info.value.key == "seeds"
+    assert "0 appears twice (entries 0 and 2)" in str(info.value) and "distinct values" in str(info.value)
+    with pytest.raises(ConfigError, match=r"--set seeds=\[1, 1\]: key 'seeds': 1 appears twice"):
+        load_config(write(tmp_path, "seeds: [0]"), Seeded, ["seeds=[1, 1]"])
+    with pytest.raises(ValueError, match=r"Seeded.seeds = \(3, 3\): 3 appears twice"):
+        Seeded(seeds=(3, 3))
+
+
+def test_an_override_error_names_the_override_also_in_lists_and_sections(tmp_path):
+    p = write(tmp_path, "n_grains: 5\nshapes: [{kind: disk}, {kind: ellipse}]\n")
+    with pytest.raises(ConfigError) as info:  # a list index in the override
+        load_config(p, Pack, ["shapes.1.kind=square"])
+    assert info.value.source == "--set shapes.1.kind=square" and info.value.key == "shapes[1].kind"
+    with pytest.raises(ConfigError) as info:  # a cross-field rule broken by an override inside
+        load_config(p, Pack, ["n_grains=1"])
+    assert info.value.source == str(p)  # top level: the rule is the file's as much as the override's

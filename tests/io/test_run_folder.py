@@ -131,3 +131,95 @@ def test_checkpoint_template_mismatch_is_an_error(tmp_path):
         load_checkpoint(path, {"x": np.zeros(3)})
     with pytest.raises(ValueError, match="step"):
         save_checkpoint(tmp_path, {"x": 1}, -1)
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_files_get_the_mode_the_umask_gives(tmp_path, umask, mode):
+    """Like open(): 0o666 & ~umask (a bare temporary file would be 0600 whatever the umask)."""
+    import os
+    import stat
+
+    old = os.umask(umask)
+    try:
+        run = create_run(tmp_path, "m", config={"a": 1})
+        run.write_results({"phi": 0.8})
+        run.save_arrays("x", x=np.zeros(2))
+        save_checkpoint(run.checkpoint_dir, {"x": np.zeros(2)}, 0)
+    finally:
+        os.umask(old)
+    for name in ("config.yaml", "record.json", "results.json", "x.npz", "checkpoints/ckpt_0000000000.npz"):
+        assert stat.S_IMODE((run.path / name).stat().st_mode) == mode, name
+
+
+def test_load_pytree_checks_every_leaf_and_names_the_file(tmp_path):
+    from granjax.io.results import CheckpointMismatch, load_pytree, read_pytree_meta, save_pytree
+
+    tree = {"a": np.arange(3, dtype=np.int32), "b": {"c": np.zeros((2, 2)), "d": 0.5}}
+    path = save_pytree(tmp_path / "t.npz", tree, {"format": 7, "note": "x"})
+    assert read_pytree_meta(path) == {"format": 7, "note": "x"}
+    back, meta = load_pytree(path, tree)
+    assert meta["format"] == 7 and back["b"]["d"] == 0.5
+    np.testing.assert_array_equal(back["a"], tree["a"])
+    # abstract templates (jax.ShapeDtypeStruct) give JAX arrays
+    abstract = jax.tree_util.tree_map(lambda v: jax.ShapeDtypeStruct(np.shape(v), np.asarray(v).dtype), tree)
+    back, _ = load_pytree(path, abstract)
+    assert isinstance(back["b"]["c"], jax.Array) and back["b"]["c"].shape == (2, 2)
+    for bad, fragment in [
+        ({"a": np.arange(4, dtype=np.int32), "b": tree["b"]}, r"leaf \['a'\]: stored \(3,\) int32 does not match "
+                                                             r"the template's \(4,\) int32"),
+        ({"a": np.arange(3, dtype=np.int64), "b": tree["b"]}, r"leaf \['a'\]: stored \(3,\) int32 .* int64"),
+        ({"a0": tree["a"], "b": tree["b"]}, r"leaf 0 is \['a'\], the template's is \['a0'\]"),
+        ({"a": tree["a"]}, "3 leaves, the template has 1"),
+    ]:
+        with pytest.raises(CheckpointMismatch, match=fragment) as info:
+            load_pytree(path, bad)
+        assert str(path) in str(info.value) and isinstance(info.value, ValueError)
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(CheckpointMismatch, match=r"junk.npz cannot be read"):
+        load_pytree(tmp_path / "junk.npz", tree)
+
+
+def test_latest_checkpoint_finds_a_jobs_own_file_names(tmp_path):
+    import os
+
+    run = create_run(tmp_path, "r")
+    assert run.latest_checkpoint() is None
+    run.checkpoint_dir.mkdir()
+    for k, name in enumerate(("seed3.npz", "seed0.npz")):
+        (run.checkpoint_dir / name).write_bytes(b"x")
+        os.utime(run.checkpoint_dir / name, ns=(10**18 + k, 10**18 + k))
+    (run.checkpoint_dir / ".seed9.npz.abc.tmp").write_bytes(b"x")  # a write in progress is none
+    assert run.latest_checkpoint().name == "seed0.npz"  # the newest
+    save_checkpoint(run.checkpoint_dir, {"x": np.zeros(1)}, 4)
+    assert run.latest_checkpoint().name == "ckpt_0000000004.npz"  # step-numbered ones first
+
+
+def test_wall_time_is_the_sum_of_the_sessions(tmp_path):
+    """A resumed run's wall_s adds up its sessions; a session whose process was killed (still
+    'running') ends at the last file it wrote; the time between sessions is not counted."""
+    import os
+    import time
+
+    run = create_run(tmp_path, "w")
+    start = run.record["sessions"][0]["start_unix"]
+    run.save_arrays("a", x=np.zeros(1))
+    os.utime(run.path / "a.npz", (start + 5.0, start + 5.0))  # its last write, 5 s in
+    os.utime(run.path / "record.json", (start + 1.0, start + 1.0))
+    # the process died here (SIGKILL): no end recorded. A day later, a resume:
+    again = type(run)(run.path)
+    again.begin_session()
+    first = again.record["sessions"][0]
+    assert first["status"] == "killed" and first["wall_s"] == pytest.approx(5.0)
+    assert again.record["status"] == "running" and len(again.record["resumes"]) == 1
+    time.sleep(0.05)
+    again.set_status("complete")
+    s = again.record["sessions"]
+    assert [x["status"] for x in s] == ["killed", "complete"] and 0.05 <= s[1]["wall_s"] < 5
+    assert again.record["wall_s"] == pytest.approx(5.0 + s[1]["wall_s"])
+
+
+def test_record_holds_seeds_or_seed(tmp_path):
+    many = create_run(tmp_path, "s", seeds=[0, 3]).record
+    assert many["seeds"] == [0, 3] and "seed" not in many
+    one = create_run(tmp_path, "t", seed=5).record
+    assert one["seed"] == 5 and "seeds" not in one
