@@ -150,10 +150,12 @@ def plot_phi_z_vs_aspect_ratio(target, table, *, reference_phi: float | None = 0
         ax.set_xlabel("aspect ratio A = b/a (–)")
         ax.set_ylabel(label)
         ax.invert_xaxis()
-        ax.legend(fontsize="small")
+        if k == 0:  # one legend under both panels: the Z panel's markers mean the same
+            handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize="small", frameon=False)
     title = "frictionless ellipses (§5.5, fig 5.8)"
     fig.suptitle(title + (f", {n_grains} grains per packing" if n_grains else ""), fontsize="medium")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     return _save(fig, target)
 
 
@@ -202,7 +204,7 @@ def plot_reconstructions(target, originals, recons, *, iou: Sequence[float] | No
             if r == 1 and iou is not None:
                 ax.set_xlabel(f"IoU {float(iou[i]):.2f}", fontsize=7)
     fig.suptitle("held-out grains (64 × 64 px) and their reconstructions", fontsize="medium")
-    fig.tight_layout()
+    fig.tight_layout(h_pad=0.8)
     return _save(fig, target)
 
 

@@ -272,7 +272,8 @@ def plot_rve_study(target, studies: Sequence[Any], *, labels: Sequence[str] | No
       studies: `granjax.packing.measure.RVEStudy` results (``diameters``, ``deviation``).
       labels: one legend entry per study (default "run 0", "run 1", …).
       rve_diameter: the diameter the packing was measured with, m: a dashed vertical line.
-      title: default "RVE size study (§5.5)".
+      title: default "RVE size study (§5.5): |Z̄_i − Z| against D" (Z̄_i: Z of the grains in a
+        circle of diameter D_i, averaged over D_{i−1}, D_i, D_{i+1}; Z: all grains off the walls).
     """
     ax, path = new_axes(target, figsize)
     if labels is not None and len(labels) != len(studies):
@@ -288,7 +289,7 @@ def plot_rve_study(target, studies: Sequence[Any], *, labels: Sequence[str] | No
     if len(studies) > 1 or rve_diameter is not None:
         ax.legend(fontsize="small")
     ax.set_title(_mathtext_z(title) if title else
-                 r"RVE size study (§5.5): $\bar{Z}_i$ = Z in a circle of diameter D, smoothed")
+                 r"RVE size study (§5.5): $|\bar{Z}_i - Z|$ against D")
     return finish(ax, path)
 
 
@@ -321,7 +322,9 @@ def plot_templates(target, templates, *, names: Sequence[str] | None = None, col
     cols = min(columns, t)
     rows = -(-t // cols)
     side = 2.7 if d == 2 else 3.0
-    fig = figure((side * cols, side * rows + 0.35 * (d == 2) + (0.4 if title else 0)))
+    title_lines = 2 + (descriptors is not None)
+    panel_h = side + (0.12 * title_lines + 0.2 if d == 2 else 0.2 * title_lines + 0.4)  # room for the panel's title and x label
+    fig = figure((side * cols, panel_h * rows + (0.5 if title else 0)))
     pal = palette(t)
     lim = 1.1 * float(np.max(np.abs(np.where(mask[..., None], nodes, 0.0))))  # same scale in every panel
     axes = []
