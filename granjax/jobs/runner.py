@@ -36,7 +36,7 @@ from granjax.jobs.registry import (JobSpec, allowed_plugins, check_job_name, fol
                                    load_plugins)
 
 __all__ = ["EXIT_CODES", "FAULT_ENV", "QUICKSTART_ENV", "InjectedFault", "Progress", "RunFinished",
-           "default_config_path", "fault_point", "read_job_name", "reset_faults", "resolve_config",
+           "default_config_path", "fault_hits", "fault_point", "read_job_name", "reset_faults", "resolve_config",
            "run_config", "summary_lines"]
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"
@@ -64,15 +64,13 @@ def fault_point(name: str) -> None:
     ``sigterm`` or ``sigkill`` (a real signal to this process) or ``error`` (an
     `InjectedFault`). For the fault-injection tests (docs/reliability.md).
     """
+    _FAULT_HITS[name] = _FAULT_HITS.get(name, 0) + 1  # counted always: `fault_hits`
     spec = os.environ.get(FAULT_ENV)
     if not spec:
         return
     target, _, action = spec.partition(":")
     target, _, nth = target.partition("@")
-    if target != name:
-        return
-    _FAULT_HITS[name] = _FAULT_HITS.get(name, 0) + 1
-    if _FAULT_HITS[name] != int(nth or 1):
+    if target != name or _FAULT_HITS[name] != int(nth or 1):
         return
     action = action or "interrupt"
     if action == "interrupt":
@@ -89,6 +87,11 @@ def fault_point(name: str) -> None:
 def reset_faults() -> None:
     """Forget how often each fault point was passed (tests that run several jobs in one process)."""
     _FAULT_HITS.clear()
+
+
+def fault_hits() -> dict[str, int]:
+    """How often each fault point was passed in this process (since `reset_faults`)."""
+    return dict(_FAULT_HITS)
 
 
 # --------------------------------------------------------------------------- progress

@@ -144,3 +144,20 @@ def test_a_partial_section_keeps_the_jobs_default():
     assert cfg.model == dataclasses.replace(CPU_CONFIG, latent_dim=4)  # not the thesis widths
     cfg = from_dict(get_job("ellipse_validation").schema, {"setup": {"spacing": 7.0}})
     assert cfg.setup.mu == 0.0 and cfg.setup.spacing == 7.0  # still frictionless
+
+
+@pytest.mark.parametrize("data, key, fragment", [
+    ({"measure": {"rve_diameter": float("inf")}}, "measure.rve_diameter", "value inf is not finite"),
+    ({"seeds": [0, 1, 0]}, "seeds", "0 appears twice (entries 0 and 2)"),
+    ({"setup": {"k_n": float("inf")}}, "setup.k_n", "is not finite"),
+])
+def test_packing_config_refuses_infinite_sizes_and_repeated_seeds(data, key, fragment):
+    with pytest.raises(ConfigError) as info:
+        from_dict(get_job("packing").schema, data, source="p.yaml")
+    assert info.value.key == key and fragment in str(info.value) and "p.yaml" in str(info.value)
+
+
+@pytest.mark.parametrize("job", ["ellipse_validation", "rca_packing_sweep"])
+def test_other_seeded_jobs_refuse_repeated_seeds(job):
+    with pytest.raises(ConfigError, match=r"key 'seeds': 3 appears twice"):
+        from_dict(get_job(job).schema, {"seeds": [3, 3]})
