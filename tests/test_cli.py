@@ -482,3 +482,48 @@ def test_a_config_does_not_import_a_module_unless_opted_in(tmp_path, monkeypatch
     assert (mod / "granjax_side_effect.py.imported").exists()
     cfg.write_text("job: toy_side\nsteps: 2\n")
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+
+
+def test_progress_on_a_terminal_is_a_tqdm_bar_with_the_given_eta():
+    import io
+
+    from granjax.jobs import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    buf = Tty()
+    prog = Progress("pack", stream=buf, min_interval=0.0)
+    prog.stage("building 2 shapes")
+    prog(300, 1200, "seed 0: KE 3 J", eta=95.0)
+    prog(1200, 1200, "done")
+    text = buf.getvalue()
+    assert text.startswith("[pack] building 2 shapes  (")
+    frames = [f for f in text.replace("\n", "\r").split("\r") if f.startswith("[pack]") and "|" in f]
+    mid = [f for f in frames if "300/1200" in f]
+    assert mid and "25.0%|" in mid[0] and "eta 1 min 35 s  seed 0: KE 3 J" in mid[0], frames
+    assert "100.0%|" in frames[-1] and "1200/1200" in frames[-1] and "eta" not in frames[-1]
+
+
+def test_rest_eta_extrapolates_the_energy_decay_to_the_threshold():
+    from granjax.jobs.packing import RestEta
+
+    eta = RestEta()
+    # free fall: the energy rises, no estimate; then it decays as KE = 1e6 e^(-s/500)
+    assert eta.update(100, 1e5, 1.0, 40_000, now=0.0) == (None, None)
+    assert eta.update(200, 4e5, 1.0, 40_000, now=1.0) == (None, None)
+    for k, s in enumerate(range(300, 1300, 100)):
+        at_rest, seconds = eta.update(s, 1e6 * np.exp(-(s - 300) / 500), 1.0, 40_000, now=2.0 + k)
+    # at step 1200: KE = 1e6 e^(-1.8); rest (KE = 1) at s = 300 + 500 ln 1e6 = 7208
+    assert at_rest == pytest.approx(300 + 500 * np.log(1e6), abs=2)
+    assert seconds == pytest.approx((at_rest - 1200) / 100, rel=1e-6)  # 1 s per 100 steps
+    # never past the step limit, and 0 steps left once below the threshold
+    capped = RestEta()
+    for k, s in enumerate(range(100, 1100, 100)):
+        got = capped.update(s, 1e6 * np.exp(-s / 500), 1.0, 2_000, now=float(k))
+    assert got[0] == 2_000
+    low = RestEta()
+    for k, s in enumerate((100, 200, 300)):
+        got = low.update(s, 0.5, 1.0, 2_000, now=float(k))
+    assert got[0] == 300
