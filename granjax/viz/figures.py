@@ -83,7 +83,8 @@ def plot_success_rate(target, axes, rate, *, realisations: int | None = None):
     """
     Rs, Cs, As = axes
     fig = figure((4.2 * len(Cs), 3.6))
-    label = "success rate (–)" if realisations is None else f"success rate over {realisations} realisations (–)"
+    label = ("success rate (–)" if realisations is None else
+             f"success rate over {realisations} realisation{'s' if realisations != 1 else ''} (–)")
     for j in range(len(Cs)):
         ax = fig.add_subplot(1, len(Cs), j + 1)
         plot_map(ax, np.asarray(rate)[:, j, :].T, x=Rs, y=As, label=label, xlabel=AXIS_LABELS["R"],
