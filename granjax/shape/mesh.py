@@ -18,7 +18,9 @@ exact for that mesh:
 
 Defaults: ``spacing`` h = r_eq / 10 with r_eq = (3V / 4π)^(1/3) (as `sphere`),
 reduced to r_in / 4 for thin grains; a grid with fewer than 4 cells across the
-inscribed diameter is refused. ``n_nodes`` = S / (3.1 h²), the node density
+inscribed diameter is refused, and so is one of more than ``max_grid_points``
+points (default 2^22, `granjax.shape.templates.check_grid_size`: the error names
+the spacing range that fits, or calls the grain too thin for the bound). ``n_nodes`` = S / (3.1 h²), the node density
 of `sphere`'s 402 nodes at h = r/10.
 
 `template_3d` assembles a template from any exact shape description (the 3D
@@ -35,7 +37,7 @@ from granjax.shape.mesh_distance import MeshDistance
 from granjax.shape.mesh_geometry import (face_areas, mesh_moments, signed_volume, surface_nodes,
                                          validate_mesh)
 from granjax.shape.outline import grid_axes
-from granjax.shape.templates import DEFAULT_DENSITY, grid_around, make_template
+from granjax.shape.templates import DEFAULT_DENSITY, MAX_GRID_POINTS, check_grid_size, make_template
 
 __all__ = ["default_n_nodes", "from_implicit", "from_mesh", "nudge_off_level", "principal_frame_3d",
            "quaternion_to_rotation", "rotation_to_quaternion", "template_3d"]
@@ -91,7 +93,8 @@ def principal_frame_3d(J):
 # ----------------------------------------------------------------------------- templates
 
 def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node_weight, *,
-                spacing=None, density=DEFAULT_DENSITY, radius=None, r_in=None):
+                spacing=None, density=DEFAULT_DENSITY, radius=None, r_in=None,
+                max_grid_points: int = MAX_GRID_POINTS):
     """Assemble a 3D template from an exact shape description (building block).
 
     Args:
@@ -102,6 +105,8 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
       spacing: h (default r_eq/10, lowered to r_in/4 for thin grains).
       radius: exact bounding radius (default max |surface − centroid|).
       r_in: inscribed radius if known (else estimated as −min Φ on the grid).
+      max_grid_points: bound on the grid's points (`check_grid_size`: a larger grid is a
+        ValueError naming the spacing to use).
     Returns:
       (template, centroid [3], R [3, 3]) with world = centroid + R @ body.
     """
@@ -111,17 +116,19 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
     lo, hi = body_surface.min(axis=0), body_surface.max(axis=0)
     r_eq = (3 * volume / (4 * np.pi)) ** (1 / 3)
 
-    def sample(h):
-        origin, shape = grid_around(lo, hi, h)
+    def sample(h, coarsest):
+        origin, shape = check_grid_size(lo, hi, h, max_points=max_grid_points, coarsest=coarsest)
         pts = grid_axes(origin, h, shape).reshape(-1, 3)
         return origin, sdf_world(pts @ R.T + c).reshape(tuple(shape))
 
     if spacing is None:
         h = r_eq / 10 if r_in is None else min(r_eq / 10, r_in / 4)
-        origin, phi = sample(h)
-        if r_in is None and -phi.min() + 0.5 * np.sqrt(3) * h < 4 * h:  # thin: refine once
+        origin, phi = sample(h, None if r_in is None else r_in / 2)
+        r_up = -phi.min() + 0.5 * np.sqrt(3) * h  # Φ is 1-Lipschitz: r_in ≤ −min Φ + h√3/2
+        if r_in is None and r_up < 4 * h:  # thin: refine once (bounded by max_grid_points)
+            coarse = (origin, phi, h)
             h = max(-phi.min(), 1e-3 * r_eq) / 4
-            origin, phi = sample(h)
+            origin, phi = sample(h, lambda: _inscribed_radius_lower(sdf_world, *coarse, R, c) / 2)
     else:
         h = float(spacing)
         if not np.isfinite(h) or h <= 0:
@@ -130,7 +137,7 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
             raise ValueError(
                 f"grid too coarse for the grain: spacing {h:.4g} leaves fewer than 4 cells "
                 f"across the inscribed diameter {2 * r_in:.4g}; use spacing <= {r_in / 2:.4g}")
-        origin, phi = sample(h)
+        origin, phi = sample(h, None if r_in is None else r_in / 2)
     if r_in is not None:
         r_in_max = r_in
     elif h <= -phi.min() / 2:  # a grid sample already proves r_in >= 2h: no refinement needed
@@ -148,6 +155,30 @@ def template_3d(sdf_world, volume, centroid, J, surface_world, nodes_world, node
     tmpl = make_template(phi, origin, h, nodes, node_weight, volume, inertia,
                          density=density, radius=radius)
     return tmpl, c, R
+
+
+def _inscribed_radius_lower(sdf_world, origin, phi, h, R, c):
+    """A lower bound on the inscribed radius: the depth of the deepest point a local search finds.
+
+    Pattern search (5 × 5 × 5 points, step halved when no point is deeper) from the deepest
+    grid sample, down to a step of an eighth of the depth found: a point with Φ = −depth
+    exists, so a spacing ≤ depth/2 keeps 4 cells across the inscribed diameter. 0 when no
+    point inside is found (a grain thinner than the search can see).
+    """
+    idx = np.unravel_index(np.argmin(phi), phi.shape)
+    best, depth = origin + h * np.asarray(idx), -float(phi.min())
+    offs = np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    step = h / 2
+    for _ in range(200):
+        if step <= max(depth, 0.0) / 8 or step < 1e-9 * h:
+            break
+        vals = sdf_world((best + step * offs) @ R.T + c)
+        k = int(np.argmin(vals))
+        if -vals[k] > depth:
+            best, depth = best + step * offs[k], -float(vals[k])
+        else:
+            step /= 2
+    return max(depth, 0.0)
 
 
 def _inscribed_radius_bound(sdf_world, phi, origin, h, R, c):
@@ -175,7 +206,8 @@ def default_n_nodes(area, h):
 
 
 def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | None = None,
-              density: float = DEFAULT_DENSITY, return_pose: bool = False):
+              density: float = DEFAULT_DENSITY, return_pose: bool = False,
+              max_grid_points: int = MAX_GRID_POINTS):
     """A 3D grain template (T = 1) from a closed triangle mesh (G1; §3.1, §4.1).
 
     Args:
@@ -187,6 +219,7 @@ def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | N
       density: ρ, mass per length³.
       return_pose: also return (centroid [3], quaternion [4] (w, x, y, z)) of the
         body frame in the input frame: world = centroid + R(q) @ body.
+      max_grid_points: bound on the level-set grid (default 2^22 points, 32 MiB).
     Returns:
       `GrainTemplates` with exact Φ, volume, principal inertia, area-weighted
       nodes; with ``return_pose`` the tuple (template, centroid, quaternion).
@@ -200,9 +233,14 @@ def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | N
     area = float(face_areas(V, F).sum())
     r_eq = (3 * vol / (4 * np.pi)) ** (1 / 3)
     h_nodes = r_eq / 10 if spacing is None else float(spacing)
+    if spacing is not None and np.isfinite(h_nodes) and h_nodes > 0:
+        # the grid's size first: the nodes' default count also grows as 1/h² (subdivision)
+        body = (V - c) @ principal_frame_3d(J)[0]
+        check_grid_size(body.min(axis=0), body.max(axis=0), h_nodes, max_points=max_grid_points)
     n = default_n_nodes(area, h_nodes) if n_nodes is None else int(n_nodes)
     nodes, w = surface_nodes(V, F, n)
-    tmpl, c, R = template_3d(dist, vol, c, J, V, nodes, w, spacing=spacing, density=density)
+    tmpl, c, R = template_3d(dist, vol, c, J, V, nodes, w, spacing=spacing, density=density,
+                             max_grid_points=max_grid_points)
     if return_pose:
         return tmpl, c, rotation_to_quaternion(R)
     return tmpl
@@ -228,7 +266,7 @@ def from_implicit(sdf_fn, bounds, *, resolution: int = 64, spacing: float | None
     if resolution < 8:
         raise ValueError(f"resolution must be >= 8, got {resolution}")
     hm = np.max(hi - lo) / resolution
-    origin, shape = grid_around(lo, hi, hm, margin_cells=1)
+    origin, shape = check_grid_size(lo, hi, hm, margin_cells=1, what="marching-cubes grid")
     pts = grid_axes(origin, hm, shape).reshape(-1, 3)
     val = np.asarray(sdf_fn(pts), dtype=np.float64).reshape(tuple(shape))
     border = np.concatenate([val[[0, -1]].ravel(), val[:, [0, -1]].ravel(), val[..., [0, -1]].ravel()])

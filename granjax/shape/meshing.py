@@ -25,7 +25,7 @@ from granjax.shape.levelset import value
 from granjax.shape.mesh import nudge_off_level
 from granjax.shape.mesh_geometry import signed_volume
 from granjax.shape.outline import grid_axes, resample_closed
-from granjax.shape.templates import GrainTemplates, grid_around
+from granjax.shape.templates import GrainTemplates, check_grid_size
 
 
 def _template_grid(templates: GrainTemplates, t: int):
@@ -60,7 +60,8 @@ def _resample(phi, origin, h, new_h, smooth):
     """Φ sampled with the template's interpolant on a grid of spacing new_h (one cell margin)."""
     d = phi.ndim
     hi = origin + h * (np.asarray(phi.shape) - 1)
-    new_origin, shape = grid_around(origin, hi, new_h, margin_cells=1)
+    new_origin, shape = check_grid_size(origin, hi, new_h, margin_cells=1,
+                                        what="resampled grid (n_faces too large?)")
     pts = grid_axes(new_origin, new_h, shape).reshape(-1, d)
     n = pts.shape[0]
     pts = np.concatenate([pts, np.zeros(((-n) % _CHUNK, d))])

@@ -33,7 +33,8 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from granjax.shape.templates import DEFAULT_DENSITY, GrainTemplates, grid_around, make_template
+from granjax.shape.templates import (DEFAULT_DENSITY, MAX_GRID_POINTS, GrainTemplates, check_grid_size,
+                                     make_template)
 
 _SDF_CHUNK = 2_000_000  # point–segment pairs per chunk: bounds memory to ~100 MB
 OPEN_GAP_RATIO = 10.0
@@ -213,7 +214,7 @@ def grid_axes(origin, spacing, shape):
 
 def template_2d(sdf_world, area, centroid, J, outline_world, *, r_in, spacing=None,
                 n_nodes=None, density=DEFAULT_DENSITY, nodes_world=None, node_weight=None,
-                radius=None):
+                radius=None, max_grid_points: int = MAX_GRID_POINTS):
     """Assemble a 2D template from an exact shape description (building block).
 
     Args:
@@ -225,6 +226,7 @@ def template_2d(sdf_world, area, centroid, J, outline_world, *, r_in, spacing=No
       r_in: inscribed radius (for the default spacing and the too-coarse check).
       nodes_world, node_weight: optional exact nodes [M, 2] and weights [M].
       radius: exact bounding radius (default: max |outline − centroid|).
+      max_grid_points: bound on the grid's points (`check_grid_size`).
     Returns:
       (template, centroid [2], R [2, 2]) with world = centroid + R @ body.
     """
@@ -247,7 +249,7 @@ def template_2d(sdf_world, area, centroid, J, outline_world, *, r_in, spacing=No
         raise ValueError("n_nodes disagrees with the nodes given")
     nodes = (np.asarray(nodes_world) - c) @ R
     lo, hi = body_outline.min(axis=0), body_outline.max(axis=0)
-    origin, shape = grid_around(lo, hi, h)
+    origin, shape = check_grid_size(lo, hi, h, max_points=max_grid_points, coarsest=r_in / 2)
     pts = grid_axes(origin, h, shape).reshape(-1, 2)
     phi = sdf_world(pts @ R.T + c).reshape(tuple(shape))
     if radius is None:

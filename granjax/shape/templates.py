@@ -281,6 +281,68 @@ def solid_cover(phi, origin, spacing: float, radius: float,
     return best
 
 
+#: Largest level-set grid a constructor builds, in points per template: 2^22 ≈ 4.2 million
+#: (161³; 32 MiB of float64 Φ). The engine stacks templates padded to the largest grid, and
+#: the exact mesh distance and `solid_cover` cost time per point (a 10⁶-point grid already
+#: takes minutes to build). `check_grid_size` enforces it; the constructors take
+#: ``max_grid_points`` to raise it knowingly.
+MAX_GRID_POINTS = 2**22
+
+
+def _grid_points(lo, hi, spacing, margin_cells):
+    return int(np.prod(grid_around(lo, hi, spacing, margin_cells)[1].astype(np.float64)))
+
+
+def check_grid_size(lo, hi, spacing: float, *, max_points: int = MAX_GRID_POINTS,
+                    coarsest=None, margin_cells: int = 3, what: str = "grain"):
+    """`grid_around(lo, hi, spacing)`, or a ValueError naming the spacing to use if too large.
+
+    The grid may hold at most ``max_points`` points. The error gives the grid's size and
+    memory, and the finest spacing whose grid fits; ``coarsest`` (e.g. r_in / 2, the
+    coarsest grid with 4 cells across the inscribed diameter; a float, or a callable
+    evaluated only when the grid is too large) is quoted as the other end of the usable
+    range, or, if even it does not fit, the grain is called too thin for the bound.
+    Returns (origin [d], shape [d]).
+    """
+    origin, shape = grid_around(lo, hi, spacing, margin_cells)
+    n = int(np.prod(shape.astype(np.float64)))
+    if n <= max_points:
+        return origin, shape
+    if callable(coarsest):
+        coarsest = coarsest()
+    fit = _finest_fitting_spacing(lo, hi, spacing, max_points, margin_cells)
+    dims = " × ".join(str(int(k)) for k in shape)
+    msg = (f"the level-set grid of this {what} at spacing {spacing:.4g} would have {dims} = {n:,} "
+           f"points ({8 * n / 2**30:.3g} GiB of float64), over the bound of {max_points:,} "
+           "(max_grid_points)")
+    if coarsest is not None and fit > coarsest:
+        n_c = _grid_points(lo, hi, coarsest, margin_cells)
+        raise ValueError(
+            msg + f"; even spacing {coarsest:.4g}, the coarsest with 4 cells across the inscribed "
+            f"diameter, needs {n_c:,} points: the {what} is too thin for a grid this size "
+            "(thicken it, or pass a larger max_grid_points knowingly)")
+    rng = f" (and <= {coarsest:.4g}, 4 cells across the inscribed diameter)" if coarsest else ""
+    raise ValueError(msg + f"; use spacing >= {fit:.4g}{rng}: "
+                           f"{_grid_points(lo, hi, fit, margin_cells):,} points")
+
+
+def _finest_fitting_spacing(lo, hi, spacing, max_points, margin_cells):
+    """The finest spacing (≥ ``spacing``, rounded up to 4 significant digits) whose grid fits."""
+    a, b = float(spacing), float(np.max(np.asarray(hi, float) - np.asarray(lo, float))) + spacing
+    while _grid_points(lo, hi, b, margin_cells) > max_points:  # (a bound too fine to fit)
+        b *= 2
+    for _ in range(200):  # bisection in log spacing: the point count falls as spacing grows
+        mid = np.sqrt(a * b)
+        a, b = (mid, b) if _grid_points(lo, hi, mid, margin_cells) > max_points else (a, mid)
+        if b / a < 1 + 1e-6:
+            break
+    e = np.floor(np.log10(b)) - 3
+    h = np.ceil(b / 10**e) * 10**e  # printed with 4 significant digits, and still fits
+    while _grid_points(lo, hi, h, margin_cells) > max_points:
+        h += 10**e
+    return float(h)
+
+
 def grid_around(lo, hi, spacing: float, margin_cells: int = 3):
     """Origin [d] and shape [d] of a grid with spacing h covering [lo, hi] plus a margin.
 
@@ -415,7 +477,7 @@ def disk(radius: float, *, n_nodes: int = 100, spacing: float | None = None,
     if radius <= 0:
         raise ValueError(f"disk radius must be > 0, got {radius}")
     h = radius / 10 if spacing is None else spacing
-    origin, shape = grid_around([-radius] * 2, [radius] * 2, h)
+    origin, shape = check_grid_size([-radius] * 2, [radius] * 2, h, what="disk")
     pts = np.stack(np.meshgrid(*[origin[k] + h * np.arange(shape[k]) for k in range(2)],
                                indexing="ij"), axis=-1)
     phi = np.linalg.norm(pts, axis=-1) - radius
@@ -446,7 +508,7 @@ def sphere(radius: float, *, n_nodes: int = 402, spacing: float | None = None,
     if radius <= 0:
         raise ValueError(f"sphere radius must be > 0, got {radius}")
     h = radius / 10 if spacing is None else spacing
-    origin, shape = grid_around([-radius] * 3, [radius] * 3, h)
+    origin, shape = check_grid_size([-radius] * 3, [radius] * 3, h, what="sphere")
     pts = np.stack(np.meshgrid(*[origin[k] + h * np.arange(shape[k]) for k in range(3)],
                                indexing="ij"), axis=-1)
     phi = np.linalg.norm(pts, axis=-1) - radius

@@ -149,6 +149,41 @@ def test_bad_meshes_raise():
         from_mesh(V, F, spacing=0.6)
 
 
+def test_grid_size_is_bounded_and_the_error_names_the_spacing():
+    # issue 33 item 6: a thin but valid mesh made the thin-grain refinement ask for TiB
+    import re
+
+    from granjax.shape import sphere
+    from granjax.shape.templates import MAX_GRID_POINTS, grid_around
+
+    V, F = _box_mesh(np.array([1.0, 1.0, 0.002]))  # a 2 × 2 × 0.004 plate
+    with pytest.raises(ValueError, match="too thin for a grid this size") as err:
+        from_mesh(V, F)  # refined spacing 3.9e-5: 2.9e11 points (2 TiB) without the bound
+    assert "GiB" in str(err.value) and f"{MAX_GRID_POINTS:,}" in str(err.value)
+    # thicker (0.2): the default refinement (spacing 0.0212, 176,868 points) is over a bound
+    # of 50,000, but spacings in a range fit; the error names it, and the range works
+    V, F = _box_mesh(np.array([1.0, 1.0, 0.1]))
+    with pytest.raises(ValueError, match="use spacing >=") as err:
+        from_mesh(V, F, max_grid_points=50_000)
+    lo, hi = (float(x) for x in re.search(r"use spacing >= ([\d.e-]+) \(and <= ([\d.e-]+)",
+                                           str(err.value)).groups())
+    # the upper end is half a lower bound on the inscribed radius 0.1 (a point that deep
+    # exists), so the "4 cells across" check accepts it
+    assert lo < hi <= 0.05
+    t = from_mesh(V, F, spacing=0.5 * (lo + hi), max_grid_points=50_000)
+    assert np.prod(np.asarray(t.grid_shape[0])) <= 50_000
+    assert float(t.volume[0]) == pytest.approx(2 * 2 * 0.2, rel=ROUND)
+    # an explicit spacing: the finest one that fits is named (4 significant digits)
+    with pytest.raises(ValueError, match="use spacing >= ") as err:
+        sphere(1.0, spacing=1e-3)
+    h = float(re.search(r"use spacing >= ([\d.e-]+)", str(err.value)).group(1))
+    step = 10 ** (np.floor(np.log10(h)) - 3)
+    count = lambda s: np.prod(grid_around([-1.0] * 3, [1.0] * 3, s)[1].astype(float))
+    assert count(h) <= MAX_GRID_POINTS < count(h - 2 * step)
+    with pytest.raises(ValueError, match="use spacing >= "):
+        from_mesh(*icosphere(2), spacing=1e-3)  # refused before the nodes (∝ 1/h²) are made
+
+
 # ----------------------------------------------------------------------------- to_mesh (G4)
 
 def test_to_mesh_hits_the_requested_face_count():
