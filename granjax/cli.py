@@ -150,10 +150,18 @@ def _run(args, argv) -> int:
     jobs.load_plugins(jobs.registry.allowed_plugins(args.plugins))
     # the YAML, the overrides and the job name: checked before any job module (and JAX) loads
     if args.resume:
+        from granjax.io.results import FINISHED, RunFolder
+        from granjax.jobs.runner import finished_message
+
         run_dir = Path(args.resume)
         if not (run_dir / "record.json").is_file():
             raise ConfigError("not a run folder (no record.json)", source=str(run_dir))
         job, _, _ = read_job_name(run_dir / "config.yaml", args.overrides, plugins=args.plugins)
+        done = RunFolder(run_dir)
+        if done.record.get("status") in FINISHED:  # recompute nothing, change nothing
+            print(f"granjax: {finished_message(done)}", file=sys.stderr)
+            _print_summary(done)
+            return jobs_exit(done.record["status"])
     else:
         job, _, _ = read_job_name(args.config or default_config_path(), args.overrides, plugins=args.plugins)
     if not args.quiet:
@@ -167,10 +175,6 @@ def _run(args, argv) -> int:
         run = jobs.run_config(args.config, out=args.out, overrides=args.overrides, name=args.name,
                               resume=args.resume, progress=not args.quiet, plugins=args.plugins,
                               argv=["granjax", *(sys.argv[1:] if argv is None else argv)])
-    except jobs.RunFinished as done:
-        print(f"granjax: {done}", file=sys.stderr)
-        _print_summary(done.run)
-        return jobs_exit(done.status)
     except KeyboardInterrupt as err:
         run = getattr(err, "run_folder", None)
         last = None if run is None else run.record.get("last_checkpoint")

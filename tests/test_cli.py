@@ -386,6 +386,10 @@ def test_resume_of_a_finished_run_recomputes_nothing(tmp_path, toy_module, capsy
     # even with an override: a finished run is not re-entered
     assert main(["run", "--resume", str(out / "done"), "--set", "steps=9", "--quiet"]) == 0
     assert _snapshot(out / "done") == before
+    # the library form returns it as it is
+    from granjax.jobs import run_config
+    assert run_config(resume=out / "done", progress=False).path == out / "done"
+    assert _snapshot(out / "done") == before
 
 
 def test_interrupt_before_any_checkpoint_says_so(tmp_path, toy_module, capsys):

@@ -30,11 +30,11 @@ opted in: ``granjax run --plugin package.module CONFIG`` or ``$GRANJAX_PLUGINS``
 
 from granjax.jobs.registry import (BUILTIN_JOBS, PLUGINS_ENV, JobSpec, get_job, list_jobs, load_plugins,
                                    register_job)
-from granjax.jobs.runner import (EXIT_CODES, QUICKSTART_ENV, Progress, RunFinished, default_config_path,
-                                 fault_point, resolve_config, run_config, summary_lines)
+from granjax.jobs.runner import (EXIT_CODES, QUICKSTART_ENV, Progress, default_config_path, fault_point,
+                                 resolve_config, run_config, summary_lines)
 
 __all__ = [
-    "BUILTIN_JOBS", "EXIT_CODES", "JobSpec", "PLUGINS_ENV", "Progress", "QUICKSTART_ENV", "RunFinished",
+    "BUILTIN_JOBS", "EXIT_CODES", "JobSpec", "PLUGINS_ENV", "Progress", "QUICKSTART_ENV",
     "default_config_path", "fault_point", "get_job", "list_jobs", "load_plugins", "register_job",
     "resolve_config", "run_config", "summary_lines",
 ]

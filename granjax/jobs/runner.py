@@ -6,7 +6,7 @@ times / status, and marks the record ``interrupted`` on Ctrl-C or SIGTERM and
 ``failed`` on an exception (re-raised). A job whose results say
 ``all_at_rest: false`` ends ``not_at_rest`` (its φ and Z are of grains still moving).
 ``resume=`` re-enters an existing run folder with its own config: a finished run
-(``complete`` / ``not_at_rest``) is not recomputed (`RunFinished`), and a ``--set``
+(``complete`` / ``not_at_rest``) is returned untouched, not recomputed, and a ``--set``
 that changes anything but the job's `JobSpec.resume_keys` is refused. Jobs find
 their checkpoints with ``run_folder.load_checkpoint(template)`` (X3); the record's
 ``last_checkpoint`` names the newest checkpoint file that exists. `Progress` is the
@@ -35,8 +35,8 @@ from granjax.io.results import FINISHED, RunFolder, create_run, to_jsonable, utc
 from granjax.jobs.registry import (JobSpec, allowed_plugins, check_job_name, folder_base, get_job, job_names,
                                    load_plugins)
 
-__all__ = ["EXIT_CODES", "FAULT_ENV", "QUICKSTART_ENV", "InjectedFault", "Progress", "RunFinished",
-           "default_config_path", "fault_hits", "fault_point", "read_job_name", "reset_faults", "resolve_config",
+__all__ = ["EXIT_CODES", "FAULT_ENV", "QUICKSTART_ENV", "InjectedFault", "Progress", "changed_keys",
+           "default_config_path", "finished_message", "fault_hits", "fault_point", "read_job_name", "reset_faults", "resolve_config",
            "run_config", "summary_lines"]
 
 QUICKSTART_ENV = "GRANJAX_QUICKSTART"
@@ -320,15 +320,11 @@ def _may_change(key: str, allowed: Iterable[str]) -> bool:
     return any(key == k or key.startswith(k + ".") for k in allowed)
 
 
-class RunFinished(Exception):
-    """``resume=`` named a run that already ran to its end (``complete`` or ``not_at_rest``):
-    nothing is recomputed and nothing in its folder changes."""
-
-    def __init__(self, run: RunFolder, status: str):
-        self.run, self.status = run, status
-        super().__init__(f"{run.path} is already {status} (finished {run.record.get('end_time')}); "
-                         f"nothing was recomputed. To run it again, or with changes: "
-                         f"granjax run {run.path / 'config.yaml'} [--set KEY=VALUE ...]")
+def finished_message(run: RunFolder) -> str:
+    """What a ``--resume`` of a finished run says (it recomputes nothing)."""
+    return (f"{run.path} is already {run.record.get('status')} (finished {run.record.get('end_time')}); "
+            f"nothing was recomputed. To run it again, or with changes: "
+            f"granjax run {run.path / 'config.yaml'} [--set KEY=VALUE ...]")
 
 
 class _Terminated(KeyboardInterrupt):
@@ -362,9 +358,8 @@ def _resume(run: RunFolder, overrides: list[str], plugins) -> tuple[str, JobSpec
         raise ConfigError("not a run folder (no record.json)", source=str(run.path))
     path = run.path / "config.yaml"
     job, spec, stored = resolve_config(path, (), plugins=plugins)
-    status = run.record.get("status")
-    if status in FINISHED:
-        raise RunFinished(run, status)
+    if run.record.get("status") in FINISHED:
+        return job, spec, None
     if not overrides:
         return job, spec, stored
     _, raw_sources = apply_overrides({}, overrides)
@@ -395,8 +390,9 @@ def run_config(config: str | Path | None = None, *, out: str | Path = "runs",
       overrides: ``key.sub=value`` strings (``--set``).
       resume: an existing run folder to continue from its checkpoints. Its config.yaml
         is used; ``overrides`` may change only the job's `JobSpec.resume_keys` (any other
-        change is a ConfigError: start a new run instead). A finished run raises
-        `RunFinished` and is left as it is.
+        change is a ConfigError: start a new run instead). A finished run
+        (``complete`` / ``not_at_rest``) is returned as it is: nothing recomputed, no
+        file changed.
       progress: show a stderr progress display (or a `Progress` to use).
       plugins: plug-in modules to import (their jobs may be named; `PLUGINS_ENV` adds more).
 
@@ -411,6 +407,10 @@ def run_config(config: str | Path | None = None, *, out: str | Path = "runs",
     if resume is not None:
         run = RunFolder(resume)
         job, spec, cfg = _resume(run, overrides, plugins)
+        if cfg is None:  # finished: left as it is
+            if not isinstance(progress, Progress) and progress:
+                Progress(job).stage(finished_message(run))
+            return run
         run.begin_session()
         if overrides:
             run.write_config(cfg, job=job)
