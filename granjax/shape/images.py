@@ -124,7 +124,7 @@ def _outline_from_mask_like(field, level, what):
 def from_image(image, *, pixel_size: float = 1.0, threshold: float = 0.5,
                spacing: float | None = None, n_nodes: int | None = None,
                density: float = DEFAULT_DENSITY, keep_largest: bool = False,
-               return_pose: bool = False):
+               return_pose: bool = False, min_pixels: int = 9):
     """A 2D grain template from a grain image, by a sub-pixel contour (G5; §5.1).
 
     The boundary is the marching-squares contour (skimage `find_contours`) of
@@ -133,21 +133,36 @@ def from_image(image, *, pixel_size: float = 1.0, threshold: float = 0.5,
     gives the exact level set of that polygon.
 
     Args:
-      image: [H, W] grey values, grain bright (above ``threshold``).
+      image: [H, W] grey values in [0, 1] (the convention of `to_image`), grain bright
+        (above ``threshold``); an 8-bit image must be divided by 255 first.
       pixel_size: pixel edge length (length unit; 0.045 m in the thesis's VAE packings).
+      threshold: the grey level of the boundary, in (0, 1).
       keep_largest: keep only the largest component and fill its holes
         (for noisy decoder output) instead of raising.
       return_pose: also return (centroid [2], angle) in the image frame of the
         module doc (origin at the image centre, y up).
+      min_pixels: fewest pixels above the threshold a grain may have (default 9, a 3 × 3
+        block: fewer cannot be outlined to a shape).
     Raises:
-      ValueError: no foreground, several components or a hole (unless
-        ``keep_largest``), or a grid too coarse.
+      ValueError: values outside [0, 1], no foreground, several components or a hole
+        (unless ``keep_largest``), fewer than ``min_pixels`` grain pixels, or a grid too
+        coarse.
     """
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2 or min(img.shape) < 2:
         raise ValueError(f"image must be a 2D array, got shape {img.shape}")
     if not np.all(np.isfinite(img)):
         raise ValueError("image contains NaN or Inf")
+    lo, hi = float(img.min()), float(img.max())
+    if lo < -1e-6 or hi > 1 + 1e-6:  # (float rounding of antialiased coverage allowed)
+        hint = ("; an 8-bit image: divide it by 255" if hi <= 255 and np.all(img == np.round(img))
+                else "")
+        raise ValueError(f"image values must lie in [0, 1] (grain 1 on background 0, the "
+                         f"convention of to_image), got range [{lo:.4g}, {hi:.4g}]{hint}")
+    if not 0 < threshold < 1:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    if int(min_pixels) != min_pixels or min_pixels < 1:
+        raise ValueError(f"min_pixels must be an integer >= 1, got {min_pixels}")
     px = float(pixel_size)
     if not np.isfinite(px) or px <= 0:
         raise ValueError(f"pixel_size must be > 0, got {pixel_size}")
@@ -160,6 +175,10 @@ def from_image(image, *, pixel_size: float = 1.0, threshold: float = 0.5,
         img = np.where(filled & ~keep, high, np.where(filled, img, low))
         mask = img > threshold
     _single_component(mask, "image")
+    if mask.sum() < min_pixels:
+        raise ValueError(f"the image's grain has {int(mask.sum())} pixel(s) above the threshold, "
+                         f"fewer than min_pixels={min_pixels}: too small to outline (render it "
+                         "larger, or lower min_pixels knowingly)")
     rc = _outline_from_mask_like(img, threshold, "image")
     H, W = img.shape
     outline = np.stack([(rc[:, 1] + 0.5 - W / 2) * px, (H / 2 - rc[:, 0] - 0.5) * px], axis=1)
@@ -249,8 +268,12 @@ def from_labels(labels, *, pixel_size: float = 1.0, ids=None, min_pixels: int | 
             verts = verts + (offset - 1.0) * px
             if signed_volume(verts, faces) < 0:  # skimage's winding: make it outward
                 faces = faces[:, ::-1]
-            t, c, q = from_mesh(verts, faces, spacing=spacing, n_nodes=n_nodes, density=density,
-                                return_pose=True)
+            try:
+                t, c, q = from_mesh(verts, faces, spacing=spacing, n_nodes=n_nodes, density=density,
+                                    return_pose=True)
+            except ValueError as err:  # e.g. voxels joined only at an edge or a corner, which
+                # marching cubes leaves as separate surfaces, or an internal void
+                raise ValueError(f"label {gid}: {err}") from None
             ori.append(q)
         templates.append(t)
         pos.append(c)

@@ -207,7 +207,7 @@ def default_n_nodes(area, h):
 
 def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | None = None,
               density: float = DEFAULT_DENSITY, return_pose: bool = False,
-              max_grid_points: int = MAX_GRID_POINTS):
+              max_grid_points: int = MAX_GRID_POINTS, allow_disjoint: bool = False):
     """A 3D grain template (T = 1) from a closed triangle mesh (G1; §3.1, §4.1).
 
     Args:
@@ -220,14 +220,17 @@ def from_mesh(vertices, faces, *, spacing: float | None = None, n_nodes: int | N
       return_pose: also return (centroid [3], quaternion [4] (w, x, y, z)) of the
         body frame in the input frame: world = centroid + R(q) @ body.
       max_grid_points: bound on the level-set grid (default 2^22 points, 32 MiB).
+      allow_disjoint: accept several closed surfaces as one grain (an internal void, or
+        pieces that move as one rigid body); by default a ValueError.
     Returns:
       `GrainTemplates` with exact Φ, volume, principal inertia, area-weighted
       nodes; with ``return_pose`` the tuple (template, centroid, quaternion).
     Raises:
-      ValueError: not watertight, inconsistently wound, inverted, degenerate,
-        or a grid too coarse for the grain.
+      ValueError: not watertight, inconsistently wound, inverted, degenerate, several
+        closed surfaces (unless ``allow_disjoint``), a grid too coarse for the grain, or
+        one of more than ``max_grid_points`` points (the message names the spacing to use).
     """
-    V, F = validate_mesh(vertices, faces)
+    V, F = validate_mesh(vertices, faces, allow_disjoint=allow_disjoint)
     vol, c, J = mesh_moments(V, F)
     dist = MeshDistance(V, F)
     area = float(face_areas(V, F).sum())
@@ -278,7 +281,10 @@ def from_implicit(sdf_fn, bounds, *, resolution: int = 64, spacing: float | None
     verts = verts + origin
     if signed_volume(verts, faces) < 0:  # skimage's winding convention: make it outward
         faces = faces[:, ::-1]
-    return from_mesh(verts, faces, spacing=spacing, n_nodes=n_nodes, density=density)
+    try:
+        return from_mesh(verts, faces, spacing=spacing, n_nodes=n_nodes, density=density)
+    except ValueError as err:  # e.g. two separate pieces inside bounds
+        raise ValueError(f"implicit shape: {err}") from None
 
 
 def nudge_off_level(values, level, h):

@@ -17,19 +17,20 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["cell_labels", "face_areas", "icosphere", "mesh_moments", "signed_volume", "subdivide",
-           "surface_nodes", "validate_mesh", "vertex_areas"]
+           "surface_components", "surface_nodes", "validate_mesh", "vertex_areas"]
 
 
 # ----------------------------------------------------------------------------- validation
 
-def validate_mesh(vertices, faces, *, name: str = "mesh"):
+def validate_mesh(vertices, faces, *, name: str = "mesh", allow_disjoint: bool = False):
     """Check a closed, consistently outward-oriented triangle mesh; return (V [n,3] f64, F [m,3] int).
 
     Unused vertices are dropped (faces re-indexed). Raises `ValueError` naming
     the problem: bad shapes, NaN/Inf, indices out of range, degenerate faces
     (repeated index or zero area), not watertight (an edge not shared by
-    exactly two faces), inconsistent winding, inverted (negative volume) or
-    zero volume.
+    exactly two faces), inconsistent winding, several closed surfaces (unless
+    ``allow_disjoint``: one grain is one surface; two pieces would move as one
+    rigid body), inverted (negative volume) or zero volume.
     """
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces)
@@ -67,6 +68,17 @@ def validate_mesh(vertices, faces, *, name: str = "mesh"):
     if np.any(dcount != 1):
         raise ValueError(f"{name} has inconsistently wound faces: {int(np.sum(dcount != 1))} "
                          "directed edges are used twice (neighbouring faces disagree on orientation)")
+    if not allow_disjoint:
+        comp = surface_components(F)
+        k = int(comp.max()) + 1
+        if k > 1:
+            sizes = np.bincount(comp)
+            raise ValueError(
+                f"{name} has {k} separate closed surfaces (faces per surface: "
+                f"{', '.join(str(int(x)) for x in sizes[:8])}{', …' if k > 8 else ''}); a grain is "
+                "one closed surface: split the mesh (granjax.shape.mesh_geometry.surface_components "
+                "labels each face) and make one grain of each, or pass allow_disjoint=True for a "
+                "grain with an internal void or pieces that move as one rigid body")
     vol = signed_volume(V, F)
     if abs(vol) <= 1e-12 * scale**3:
         raise ValueError(f"{name} encloses zero volume")
@@ -74,6 +86,23 @@ def validate_mesh(vertices, faces, *, name: str = "mesh"):
         raise ValueError(f"{name} is inverted: signed volume {vol:.4g} < 0 (faces are wound "
                          "clockwise seen from outside); reverse the winding, faces[:, ::-1]")
     return V, F
+
+
+def surface_components(faces) -> np.ndarray:
+    """[m] label 0..K−1 of the connected surface (faces joined by shared edges) of each face."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(faces)
+    m = F.shape[0]
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    face = np.tile(np.arange(m), 3)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    edge_id = edge_id.ravel()
+    # face ↔ edge incidence; faces sharing an edge are connected through it
+    inc = coo_matrix((np.ones(3 * m), (face, edge_id)), shape=(m, int(edge_id.max()) + 1)).tocsr()
+    _, labels = connected_components(inc @ inc.T, directed=False)
+    return labels
 
 
 def face_areas(V, F):

@@ -389,14 +389,26 @@ def make_template(
         raise ValueError(f"template dimension mismatch: nodes are {d}-D, grid is {phi.ndim}-D")
     if not np.all(np.isfinite(phi)) or not np.all(np.isfinite(nodes)):
         raise ValueError("template has NaN or Inf in its level set or nodes")
-    if density <= 0:
-        raise ValueError(f"density must be > 0, got {density}")
+    # mass properties: a negative or zero mass, volume or moment would only fail later
+    # (a ZeroDivisionError or NaN in the engine), far from its cause
+    for name, val in (("density", density), ("volume", volume), ("spacing", spacing)):
+        if not (np.ndim(val) == 0 and np.isfinite(val) and val > 0):
+            raise ValueError(f"template {name} must be a finite number > 0, got {val!r}"
+                             + (" (mass = density × volume)" if name != "spacing" else ""))
     if radius is None:
         radius = float(np.max(np.linalg.norm(nodes, axis=1)))
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"template bounding radius must be a finite number > 0, got {radius!r}")
     inertia = np.asarray(inertia_per_density, dtype=np.float64) * density
     if d == 3 and inertia.shape != (3,):
         raise ValueError(f"3D inertia must be 3 principal moments, got shape {inertia.shape}")
+    if not (np.all(np.isfinite(inertia)) and np.all(inertia > 0)):
+        raise ValueError(f"template moments of inertia must be finite and > 0, got {inertia.tolist()}")
     node_weight = np.asarray(node_weight, dtype=np.float64)
+    if node_weight.shape != nodes.shape[:1] or not np.all(np.isfinite(node_weight)) \
+            or np.any(node_weight < 0):
+        raise ValueError(f"node_weight must be [{nodes.shape[0]}] finite values >= 0, got shape "
+                         f"{node_weight.shape}")
     if d == 3:  # compact blocks of nodes for the narrow phase's culling (order is free in 3D)
         perm = block_order(nodes, NODE_BLOCK[3])
         nodes, node_weight = nodes[perm], node_weight[perm]

@@ -73,6 +73,26 @@ def test_from_image_bad_input():
     assert float(g.volume[0]) == pytest.approx(64 - 0.5, rel=1e-12)  # contour cuts 4 corners by 1/8
 
 
+def test_from_image_refuses_values_outside_0_1_and_tiny_grains():
+    # issue 33 item 8: a 0–255 image was read at threshold 0.5 of 255 (9 % more area)
+    img = to_image(ellipse_outline(2.0, 1.0, 256), 64)
+    ref = float(from_image(img).volume[0])
+    with pytest.raises(ValueError, match=r"\[0, 1\].*got range \[0, 255\].*divide it by 255"):
+        from_image(np.round(255 * img))
+    assert float(from_image(np.round(255 * img) / 255).volume[0]) == pytest.approx(ref, rel=0.01)
+    with pytest.raises(ValueError, match=r"\[0, 1\].*got range \[-0\.5"):
+        from_image(img - 0.5)
+    with pytest.raises(ValueError, match="threshold"):
+        from_image(img, threshold=1.0)
+    one = np.zeros((16, 16))
+    one[8, 8] = 1.0  # a 1-pixel grain
+    with pytest.raises(ValueError, match="1 pixel\\(s\\) above the threshold, fewer than min_pixels=9"):
+        from_image(one)
+    block = np.zeros((16, 16))
+    block[6:9, 6:9] = 1.0  # 3 × 3: the smallest accepted by default
+    assert float(from_image(block).volume[0]) == pytest.approx(9 - 0.5, rel=1e-12)
+
+
 def _draw_2d():
     I, J = np.mgrid[:160, :140].astype(float)
     lab = np.zeros((160, 140), dtype=np.int32)

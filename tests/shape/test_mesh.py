@@ -149,6 +149,48 @@ def test_bad_meshes_raise():
         from_mesh(V, F, spacing=0.6)
 
 
+def test_two_closed_surfaces_are_not_one_grain_unless_asked():
+    # issue 33 item 8: two disjoint closed surfaces were accepted as one grain
+    V, F = icosphere(2)
+    two = (np.concatenate([V, V + [3.0, 0.0, 0.0]]), np.concatenate([F, F + len(V)]))
+    with pytest.raises(ValueError, match=r"2 separate closed surfaces \(faces per surface: 320, 320\)"):
+        from_mesh(*two)
+    t = from_mesh(*two, allow_disjoint=True)  # knowingly: one rigid body of two pieces
+    assert float(t.volume[0]) == pytest.approx(2 * mesh_moments(V, F)[0], rel=ROUND)
+    # a void inside: the inner surface wound inward (volume = outer − inner)
+    void = (np.concatenate([V, 0.5 * V]), np.concatenate([F, F[:, ::-1] + len(V)]))
+    with pytest.raises(ValueError, match="separate closed surfaces"):
+        from_mesh(*void)
+    assert float(from_mesh(*void, allow_disjoint=True).volume[0]) == pytest.approx(
+        (1 - 0.125) * mesh_moments(V, F)[0], rel=ROUND)
+    # and an implicit function with two pieces inside its bounds says so
+    with pytest.raises(ValueError, match="implicit shape: .*2 separate closed surfaces"):
+        from_implicit(lambda x: np.minimum(np.linalg.norm(x - [1.5, 0, 0], axis=1),
+                                           np.linalg.norm(x + [1.5, 0, 0], axis=1)) - 1.0,
+                      ([-3.0, -1.5, -1.5], [3.0, 1.5, 1.5]), resolution=24)
+
+
+def test_negative_or_nan_mass_properties_are_refused():
+    # issue 33 item 8: a negative mass ended in a ZeroDivisionError far from its cause
+    from granjax.shape import sphere
+    from granjax.shape.templates import make_template
+
+    for bad in (-2650.0, 0.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="density must be a finite number > 0"):
+            sphere(1.0, density=bad)
+        with pytest.raises(ValueError, match="density must be a finite number > 0"):
+            from_mesh(*icosphere(2), density=bad)
+    t = sphere(1.0)
+    args = (np.asarray(t.phi[0]), np.asarray(t.origin[0]), float(t.spacing[0]),
+            np.asarray(t.nodes[0]), np.asarray(t.node_weight[0]))
+    with pytest.raises(ValueError, match="volume must be a finite number > 0"):
+        make_template(*args, -4.19, np.full(3, 1.0))
+    with pytest.raises(ValueError, match="moments of inertia must be finite and > 0"):
+        make_template(*args, 4.19, np.array([1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="node_weight"):
+        make_template(*args[:4], -args[4], 4.19, np.full(3, 1.0))
+
+
 def test_grid_size_is_bounded_and_the_error_names_the_spacing():
     # issue 33 item 6: a thin but valid mesh made the thin-grain refinement ask for TiB
     import re
