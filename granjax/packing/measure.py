@@ -7,6 +7,12 @@ finished packing, not inside the engine's step, and Voronoi tessellation
 Thesis: §5.2 (RVE: circle of diameter D = 50 m about the mean centroid; φ from a
 Voronoi tessellation of the surface points; Z = mean number of grains a grain
 touches) and §5.5 "Determination of RVE size" (capabilities P2, P3).
+
+A bulk measure for small or 3D boxes, where every grain of the RVE ball may touch a
+wall or the free surface (φ = NaN): `core_region`, the grains at least one mean grain
+diameter away from every wall and from the free surface, whose set-Voronoi cells
+(`packing_fraction` with that selection) are closed by neighbours on all sides.
+`exclusions` says which grains of a selection were left out of φ and why.
 """
 
 from __future__ import annotations
@@ -17,10 +23,15 @@ import numpy as np
 from scipy.spatial import ConvexHull, Voronoi
 
 __all__ = [
+    "CoreRegion",
+    "Exclusions",
     "PackingFraction",
     "RVEStudy",
     "contact_degree",
     "coordination_number",
+    "core_region",
+    "exclusions",
+    "free_surface_height",
     "packing_fraction",
     "rve",
     "rve_study",
@@ -143,6 +154,200 @@ def rve(centroids, active=None, *, diameter: float = 50.0, center=None, box=None
     return sel
 
 
+# --------------------------------------------------------------------------- core region
+
+
+def _mean_diameter(radius, volume, act, d):
+    if volume is not None:
+        vol = np.broadcast_to(np.asarray(volume, dtype=np.float64), act.shape)[act]
+        if not np.all(vol > 0):
+            raise ValueError("volume must be > 0 for every active grain")
+        r_eq = (3 * vol / (4 * np.pi)) ** (1 / 3) if d == 3 else np.sqrt(vol / np.pi)
+        return float(2 * r_eq.mean())
+    return float(2 * np.broadcast_to(np.asarray(radius, dtype=np.float64), act.shape)[act].mean())
+
+
+def free_surface_height(centroids, radius, box, active=None, *, column: float | None = None) -> float:
+    """Height of the lowest point of a packing's free surface (along the last axis, up), m.
+
+    The box's horizontal extent (every axis but the last) is cut into square columns of
+    side ≈ ``column`` (default: twice the mean bounding diameter); a column's surface is the
+    highest grain top (centroid height + bounding radius) of the active grains whose
+    centroid lies in it, and the free surface height is the lowest column surface (an empty
+    column gives the floor). Conservative: the packing reaches at least this high in every
+    column.
+
+    Args:
+      centroids: [N, d]; radius: [N] (or scalar) bounding radii; box: [2, d] walls, m.
+      active: [N] bool (default all); column: column side, m.
+    """
+    c = np.asarray(centroids, dtype=np.float64)
+    n, d = c.shape
+    act = _as_bool(active, n, "active")
+    b = _as_box(box, d)
+    if b is None:
+        raise ValueError("free_surface_height needs the box walls")
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+    if not act.any():
+        return float(b[0, -1])
+    col = 4.0 * float(r[act].mean()) if column is None else float(column)
+    if not col > 0:
+        raise ValueError(f"column must be > 0, got {column}")
+    width = b[1, :-1] - b[0, :-1]
+    k = np.maximum(1, np.floor(width / col).astype(np.int64))  # columns per horizontal axis
+    cell = np.clip(((c[act, :-1] - b[0, :-1]) / width * k).astype(np.int64), 0, k - 1)
+    flat = np.ravel_multi_index(tuple(cell.T), tuple(k))
+    top = np.full(int(np.prod(k)), b[0, -1])
+    np.maximum.at(top, flat, c[act, -1] + r[act])
+    return float(top.min())
+
+
+@dataclass(frozen=True)
+class CoreRegion:
+    """Result of `core_region`: the grains far enough from the walls and the free surface."""
+
+    selection: np.ndarray = field(repr=False)
+    """[N] bool, active grains whose bounding sphere lies ≥ ``margin`` from every wall and
+    below the free surface by ≥ ``margin``."""
+    lower: np.ndarray
+    """[d] lower corner of the box their bounding spheres lie in, m (walls + margin)."""
+    upper: np.ndarray
+    """[d] upper corner: side walls − margin, and free surface − margin on the last axis, m."""
+    surface: float
+    """free-surface height (`free_surface_height`), m."""
+    margin: float
+    """clearance from walls and free surface, m."""
+    diameter: float
+    """mean grain diameter d̄ (volume-equivalent if volumes were given), m."""
+
+    @property
+    def n(self) -> int:
+        return int(self.selection.sum())
+
+    def describe(self) -> str:
+        """One line: the region, the margin and the grain count (for warnings and logs)."""
+        lo = ", ".join(f"{v:.3g}" for v in self.lower)
+        hi = ", ".join(f"{v:.3g}" for v in self.upper)
+        return (f"core region [{lo}] – [{hi}] m (margin {self.margin:.3g} m = "
+                f"{self.margin / self.diameter:.2g} d̄, d̄ = {self.diameter:.3g} m; free surface at "
+                f"{self.surface:.3g} m): {self.n} grains")
+
+
+def core_region(centroids, box, *, radius, active=None, volume=None, margin: float | None = None,
+                column: float | None = None) -> CoreRegion:
+    """The bulk of a packing in a box: grains at least ``margin`` from every wall and the free surface.
+
+    A grain is in the core when its bounding sphere (centroid ± bounding radius) keeps a gap
+    ≥ ``margin`` to the floor and the side walls and lies ≥ ``margin`` below the free surface
+    (`free_surface_height`, the lowest top of the packing's columns; last axis up). The
+    default margin is one mean grain diameter d̄: at least one layer of grains separates a
+    core grain from a wall or from the open space above, so its set-Voronoi cell is closed
+    by neighbours on all sides, and the first layer along the wall (ordered by it, and
+    whose cells reach the wall) is left out. Give `packing_fraction` this selection for φ
+    and `coordination_number` for Z of the bulk. With the default margin a grain fits in
+    the core only if the box is wider than 3 d̄ (two margins and the grain) and the packing
+    taller than 3 d̄; a useful count (tens of grains) needs ≳ 6 d̄ both ways.
+
+    Args:
+      centroids: [N, d] grain centroids, m; box: [2, d] walls (lower, upper corner), m.
+      radius: [N] (or scalar) bounding radius per grain, m.
+      active: [N] bool, grains present (default all).
+      volume: [N] grain areas (2D) / volumes (3D): d̄ is then the mean volume-equivalent
+        diameter (else twice the mean bounding radius).
+      margin: clearance, m (default d̄; ≥ 0).
+      column: column side of the free-surface estimate, m (default 4 × mean bounding radius).
+    """
+    c = np.asarray(centroids, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] not in (2, 3):
+        raise ValueError(f"centroids must be [N, 2] or [N, 3], got {c.shape}")
+    n, d = c.shape
+    act = _as_bool(active, n, "active")
+    b = _as_box(box, d)
+    if b is None:
+        raise ValueError("core_region needs the box walls")
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ValueError("radius must be finite and >= 0")
+    if not act.any():
+        raise ValueError("core_region: no active grain")
+    dia = _mean_diameter(r, volume, act, d)
+    m = dia if margin is None else float(margin)
+    if not (np.isfinite(m) and m >= 0):
+        raise ValueError(f"margin must be a finite length >= 0, got {margin}")
+    surface = free_surface_height(c, r, b, act, column=column)
+    lower = b[0] + m
+    upper = b[1] - m
+    upper[-1] = min(b[1, -1], surface) - m
+    sel = act & np.all(c - r[:, None] >= lower, axis=1) & np.all(c + r[:, None] <= upper, axis=1)
+    return CoreRegion(selection=sel, lower=lower, upper=upper, surface=surface, margin=m, diameter=dia)
+
+
+# --------------------------------------------------------------------------- why grains are left out
+
+
+_CAUSES = {
+    "near_wall": "rest on a wall or come within wall_margin of one",
+    "touching_wall": "touch a wall (contact list)",
+    "unbounded": "have an unbounded set-Voronoi cell (no grain beyond them: the free surface)",
+    "reaches_box": "have a cell reaching past a wall",
+    "reaches_hull": ("have a cell reaching out of the convex hull of the centroids (open space "
+                     "above the free surface or along a wall)"),
+    "reaches_far": "have a cell vertex farther than max_reach",
+}
+
+
+@dataclass(frozen=True)
+class Exclusions:
+    """Which candidate grains a measure left out, and why (`exclusions`)."""
+
+    candidates: np.ndarray
+    """[K] indices of the candidates (e.g. the active grains whose centroid is in the RVE ball)."""
+    causes: dict
+    """cause → [k] indices, each candidate under its first cause (keys: see `_CAUSES`)."""
+
+    @property
+    def n_excluded(self) -> int:
+        return int(sum(len(v) for v in self.causes.values()))
+
+    def summary(self, max_listed: int = 8) -> str:
+        """'7 touch a wall (grains 3, 17, …); 5 have a cell reaching past the free surface (…)'."""
+        parts = []
+        for key, idx in self.causes.items():
+            if len(idx):
+                shown = ", ".join(str(int(i)) for i in idx[:max_listed])
+                more = f", … {len(idx) - max_listed} more" if len(idx) > max_listed else ""
+                parts.append(f"{len(idx)} {_CAUSES[key]} (grains {shown}{more})")
+        return "; ".join(parts) if parts else "none excluded"
+
+
+def exclusions(candidates, fraction: "PackingFraction | None" = None, *, near_wall=None,
+               touching_wall=None) -> Exclusions:
+    """Why candidates of a φ / Z measure were left out, each under its first cause.
+
+    Args:
+      candidates: [N] bool, the grains considered (e.g. active, centroid in the RVE ball).
+      fraction: the `PackingFraction` computed on the kept candidates (its per-grain reasons:
+        unbounded cell, cell past a wall, past the hull of the centroids, too far).
+      near_wall: [N] bool, candidates dropped by the RVE's wall clearance (`rve`).
+      touching_wall: [N] bool, candidates dropped for touching a wall.
+    """
+    cand = np.asarray(candidates, dtype=bool)
+    n = cand.shape[0]
+    left = cand.copy()
+    causes = {}
+    flags = [("near_wall", near_wall), ("touching_wall", touching_wall)]
+    if fraction is not None:
+        flags += [(k, getattr(fraction, k)) for k in ("unbounded", "reaches_box", "reaches_hull",
+                                                       "reaches_far")]
+    for key, flag in flags:
+        if flag is None:
+            continue
+        hit = left & _as_bool(flag, n, key)
+        causes[key] = np.flatnonzero(hit)
+        left &= ~hit
+    return Exclusions(candidates=np.flatnonzero(cand), causes=causes)
+
+
 # --------------------------------------------------------------------------- packing fraction
 
 
@@ -164,6 +369,15 @@ class PackingFraction:
     """[N] cell area / volume per grain (NaN where not computed or excluded)."""
     excluded: np.ndarray = field(repr=False)
     """[N] bool, selected grains that were excluded."""
+    unbounded: np.ndarray | None = field(default=None, repr=False)
+    """[N] bool, selected grains with a point whose Voronoi region is unbounded."""
+    reaches_box: np.ndarray | None = field(default=None, repr=False)
+    """[N] bool, selected grains whose cell has a vertex outside ``box`` (reaches a wall)."""
+    reaches_hull: np.ndarray | None = field(default=None, repr=False)
+    """[N] bool, selected grains whose cell leaves the convex hull of the centroids (the open
+    space above a free surface or around the packing)."""
+    reaches_far: np.ndarray | None = field(default=None, repr=False)
+    """[N] bool, selected grains whose cell has a vertex farther than ``max_reach``."""
 
 
 def _polygon_areas(vertices: np.ndarray, idx: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -271,7 +485,9 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
     excluded = np.zeros(n, dtype=bool)
     if not sel_pt.any():
         return PackingFraction(phi=float("nan"), n_counted=0, n_excluded=0, grain_area=0.0, cell_area=0.0,
-                               cell=cell, excluded=excluded)
+                               cell=cell, excluded=excluded, unbounded=excluded.copy(),
+                               reaches_box=excluded.copy(), reaches_hull=excluded.copy(),
+                               reaches_far=excluded.copy())
     vor, idx = _verified_voronoi(points, owner, sel_pt, cen)
     sub_owner = owner[idx]
     point_region = np.asarray(vor.point_region)
@@ -290,16 +506,35 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
 
     ridx, valid = _padded([vor.regions[r] for r in reg])
     bad = ~valid.any(1) | ((ridx < 0) & valid).any(1)
-    v = vert[np.where(valid, np.maximum(ridx, 0), 0)]
-    out = np.zeros(valid.shape, dtype=bool)
-    if b is not None:
-        out |= np.any(v < b[0] - tolerance, axis=-1) | np.any(v > b[1] + tolerance, axis=-1)
-    if hull_eq is not None:
-        out |= np.any(v @ hull_eq[:, :d].T + hull_eq[:, d] > tolerance, axis=-1)
+    vidx = np.where(valid, np.maximum(ridx, 0), 0)  # [regions, K] vertex indices
+    # the box and hull tests per distinct vertex, in blocks (a [regions, K, facets] array
+    # of a 3D packing would take gigabytes), then gathered back onto the regions
+    used, inv = np.unique(vidx, return_inverse=True)
+    inv = inv.reshape(vidx.shape)
+    v_box = np.zeros(len(used), dtype=bool)
+    v_hull = np.zeros(len(used), dtype=bool)
+    for s0 in range(0, len(used), 16384):
+        u = vert[used[s0:s0 + 16384]]
+        if b is not None:
+            v_box[s0:s0 + 16384] = (np.any(u < b[0] - tolerance, axis=-1)
+                                    | np.any(u > b[1] + tolerance, axis=-1))
+        if hull_eq is not None:
+            v_hull[s0:s0 + 16384] = np.any(u @ hull_eq[:, :d].T + hull_eq[:, d] > tolerance, axis=-1)
+    outside_box = v_box[inv]  # [regions, K]
+    outside_hull = v_hull[inv]
+    too_far = np.zeros(valid.shape, dtype=bool)
     if max_reach is not None:
-        out |= np.linalg.norm(v - cen[grain][:, None, :], axis=-1) > max_reach
-    bad |= (out & valid).any(1)
-    np.logical_or.at(excluded, grain, bad)
+        too_far = np.linalg.norm(vert[vidx] - cen[grain][:, None, :], axis=-1) > max_reach
+
+    def per_grain(region_flag):  # [regions] → [N]: any region of the grain
+        out = np.zeros(n, dtype=bool)
+        np.logical_or.at(out, grain, region_flag)
+        return out
+
+    unbounded = per_grain(bad)
+    reasons = {name: per_grain((flag & valid).any(1) & ~bad)
+               for name, flag in (("box", outside_box), ("hull", outside_hull), ("far", too_far))}
+    excluded = unbounded | reasons["box"] | reasons["hull"] | reasons["far"]
     keep = ~excluded[grain]
     if d == 2:
         size = _polygon_areas(vert, ridx[keep], valid[keep])
@@ -312,7 +547,9 @@ def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids
     cell_area = float(cell[counted].sum())
     phi = grain_area / cell_area if counted.any() else float("nan")
     return PackingFraction(phi=phi, n_counted=int(counted.sum()), n_excluded=int(excluded.sum()),
-                           grain_area=grain_area, cell_area=cell_area, cell=cell, excluded=excluded)
+                           grain_area=grain_area, cell_area=cell_area, cell=cell, excluded=excluded,
+                           unbounded=unbounded, reaches_box=reasons["box"],
+                           reaches_hull=reasons["hull"], reaches_far=reasons["far"])
 
 
 def _padded(regions: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -343,6 +580,8 @@ def _verified_voronoi(points, owner, sel_pt, cen):
     margin = 4 * extent
     while True:
         use = dist <= r_sel + margin
+        if use.mean() > 0.5:  # most points: tessellating them all costs about as much
+            use[:] = True
         idx = np.nonzero(use)[0]
         vor = Voronoi(points[idx])
         if use.all():

@@ -299,3 +299,119 @@ def test_rve_study_on_crystal_settles_to_zero():
     assert study.diameters[1] - study.diameters[0] == 1.0  # 1 m steps (§5.5)
     window = filled[:-2] & filled[1:-1] & filled[2:]
     np.testing.assert_array_equal(study.deviation[1:-1][window], 0.0)
+
+
+# ---------------------------------------------------------------- core region (issue 34 item 4)
+
+
+def cubic_stack(k, layers, r=1.0):
+    """k × k × layers simple-cubic spheres (spacing 2r) resting on the floor of [0, 2kr]²."""
+    c = np.array([[2 * r * i + r, 2 * r * j + r, 2 * r * l + r]
+                  for i in range(k) for j in range(k) for l in range(layers)], float)
+    box = np.array([[0.0, 0.0, 0.0], [2 * r * k, 2 * r * k, 4 * r * layers]])  # lid far above
+    return c, box
+
+
+def test_core_region_of_a_cubic_stack_gives_pi_over_6():
+    from granjax.packing.measure import core_region, exclusions, free_surface_height
+
+    c, box = cubic_stack(6, 6)
+    vol = np.full(len(c), 4 / 3 * np.pi)
+    assert free_surface_height(c, 1.0, box) == 12.0  # the top of the top layer, every column
+    core = core_region(c, box, radius=1.0, volume=vol)
+    # d̄ = 2 (volume-equivalent diameter of a unit sphere): one whole layer between a core
+    # grain and each side wall, the floor and the free surface → the inner 4 × 4 × 4
+    assert core.diameter == pytest.approx(2.0, rel=1e-15) and core.margin == core.diameter
+    assert core.n == 64
+    np.testing.assert_allclose(core.lower, [2, 2, 2], rtol=1e-15)
+    np.testing.assert_allclose(core.upper, [10, 10, 10], rtol=1e-15)
+    nodes = c[:, None, :] + sphere_nodes()[None]
+    res = packing_fraction(nodes, None, vol, core.selection, centroids=c, box=box)
+    # every core cell is the lattice cube 8 r³ (exact: see the module doc), so φ = π/6
+    assert res.n_counted == 64 and res.n_excluded == 0
+    assert abs(res.phi - np.pi / 6) < EXACT
+    pairs = np.array(sorted(cKDTree(c).query_pairs(2 * (1 + 1e-9))))
+    assert coordination_number(pairs, len(c), core.selection) == 6.0  # simple cubic
+    # margin 0: every grain comes in (gap 0 is allowed); the outer ones' cells are open
+    # (the top layer's and the corners') or reach the walls / leave the hull of the
+    # centroids, and `exclusions` says which: the same 64 cubes are counted
+    edge = core_region(c, box, radius=1.0, margin=0.0)
+    assert edge.n == 216
+    res0 = packing_fraction(nodes, None, vol, edge.selection, centroids=c, box=box)
+    why = exclusions(edge.selection, res0)
+    assert res0.n_counted == 64 and why.n_excluded == res0.n_excluded == 216 - 64
+    assert abs(res0.phi - np.pi / 6) < EXACT
+    assert sum(why.causes[k].size for k in ("unbounded", "reaches_box", "reaches_hull")) == 152
+    top = np.flatnonzero(c[:, 2] == 11.0)
+    assert np.isin(top, why.causes["unbounded"]).all()  # nothing above the top layer
+    assert why.summary().endswith("(grains 0, 1, 2, 3, 4, 5, 6, 7, … 144 more)")
+
+
+def test_free_surface_is_the_lowest_column_and_core_refuses_nonsense():
+    from granjax.packing.measure import core_region, free_surface_height
+
+    c, box = cubic_stack(6, 6)
+    low = (c[:, 0] < 4) & (c[:, 1] < 4) & (c[:, 2] > 8)  # a 2 × 2 pit in one corner column
+    active = ~low
+    # columns of side 4 r = 4: the pit's column tops at 8 (its grains' tops), the others at 12
+    assert free_surface_height(c, 1.0, box, active) == 8.0
+    core = core_region(c, box, radius=1.0, active=active)
+    assert core.surface == 8.0 and core.upper[2] == 6.0
+    assert core.n == 4 * 4 * 2  # layers 2 and 3 (centroids 3, 5): bounding tops ≤ 6
+    with pytest.raises(ValueError, match="margin"):
+        core_region(c, box, radius=1.0, margin=-1.0)
+    with pytest.raises(ValueError, match="box"):
+        core_region(c, None, radius=1.0)
+
+
+def _packing(c, box, touching_wall):
+    """A `Packing` of unit spheres at rest at centroids c (just what `Packing.measure` reads)."""
+    from types import SimpleNamespace
+
+    from granjax.packing.pluviation import Packing
+
+    n = len(c)
+    nodes = sphere_nodes()
+    tpl = SimpleNamespace(radius=np.array([1.0]), volume=np.array([4 / 3 * np.pi]),
+                          nodes=nodes[None], node_mask=np.ones((1, len(nodes)), bool))
+    state = SimpleNamespace(x=c, active=np.ones(n, bool), template=np.zeros(n, np.int64),
+                            orientation=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), dim=3)
+    pairs = np.array(sorted(cKDTree(c).query_pairs(2 * (1 + 1e-9))))
+    forces = SimpleNamespace(pairs=pairs, touching=np.ones(len(pairs), bool),
+                             wall_touching=touching_wall[:, None])
+    return Packing(state=state, contacts=None, templates=tpl, params=None, box=box, steps=0,
+                   reached_rest=True, wall_time_s=0.0, compile_time_s=0.0,
+                   ke_history=np.zeros(0), forces=forces)
+
+
+def test_packing_measure_warns_why_phi_is_nan_and_gives_the_core():
+    # issue 34 item 4: a small 3D box, every RVE grain on the floor or in the top layer
+    c, box = cubic_stack(4, 2)
+    pk = _packing(c, box, touching_wall=c[:, 2] < 1.5)
+    with pytest.warns(RuntimeWarning) as rec:
+        out = pk.measure(rve_diameter=4.0)
+    msgs = [str(w.message) for w in rec if w.category is RuntimeWarning]
+    assert np.isnan(out["phi"]) and np.isnan(out["phi_core"]) and out["n_core"] == 0
+    # the 8 grains within 2 m of the mean centroid (4, 4, 2): 4 rest on the floor, the
+    # 4 above have unbounded cells (no grain above them)
+    assert out["n_rve"] == 4 and out["n_phi_excluded"] == 4
+    assert "none of the 8 active grains" in msgs[0] and "4 rest on a wall" in msgs[0]
+    assert "4 have an unbounded set-Voronoi cell" in msgs[0] and "free surface" in msgs[0]
+    assert "phi_core is NaN" in msgs[1] and "4 m tall" in msgs[1]
+    # a taller stack: the RVE about the mean centroid (6, 6, 6) holds no grain centroid
+    # (the nearest are √3 away); the core holds the inner 4 × 4 × 4 with φ = π/6 exactly
+    c, box = cubic_stack(6, 6)
+    pk = _packing(c, box, touching_wall=(c[:, 2] < 1.5) | (c.min(1) < 1.5) | (c[:, :2].max(1) > 10.5))
+    with pytest.warns(RuntimeWarning, match=r"no active grain has its centroid in the RVE.*"
+                                            r"phi_core = 0\.5236 over 64 grains"):
+        out = pk.measure(rve_diameter=3.0)
+    assert out["n_core"] == out["n_core_phi"] == 64 and out["n_core_phi_excluded"] == 0
+    assert abs(out["phi_core"] - np.pi / 6) < EXACT and out["Z_core"] == 6.0
+    assert out["free_surface"] == 12.0 and out["core_margin"] == pytest.approx(2.0, rel=1e-15)
+    # where the RVE works, its numbers are those of before and nothing warns
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        out = pk.measure(rve_diameter=5.0)  # the 8 grains (5|7, 5|7, 5|7), inside the core
+    assert out["n_rve"] == out["n_phi"] == 8 and abs(out["phi"] - np.pi / 6) < EXACT
