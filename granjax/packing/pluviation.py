@@ -161,21 +161,88 @@ class Packing:
             ori = np.asarray(jax.vmap(rotation_matrix)(jnp.asarray(ori)))
         return measure.world_nodes(tpl.nodes, tpl.node_mask, self.state.template, self.state.x, ori)
 
-    def measure(self, *, rve_diameter: float = 50.0, wall_margin: float = 0.0) -> dict:
-        """φ (set-Voronoi) and Z in the RVE (§5.2), plus counts. Grain–wall contacts don't count in Z."""
+    def measure(self, *, rve_diameter: float = 50.0, wall_margin: float = 0.0,
+                core_margin: float | None = None) -> dict:
+        """φ (set-Voronoi) and Z in the RVE (§5.2) and in the core region, plus counts.
+
+        RVE (``phi``, ``Z``, ``n_rve``, ``n_phi``, ``n_phi_excluded``): the grains whose
+        centroid lies within ``rve_diameter``/2 of the mean centroid and that neither touch
+        a wall nor come within ``wall_margin`` of one (`measure.rve`); φ over those whose
+        set-Voronoi cell is closed by neighbours (`measure.packing_fraction`).
+
+        Core (``phi_core``, ``Z_core``, ``n_core``, ``n_core_phi``, ``n_core_phi_excluded``,
+        ``core_margin``, ``core_lower``, ``core_upper``, ``free_surface``): the grains whose
+        bounding sphere keeps ``core_margin`` (default: one mean grain diameter) from every
+        wall and from the free surface (`measure.core_region`) — the bulk measure of small
+        and 3D boxes, where every grain of the RVE may touch a wall or lie in the top layer.
+
+        A NaN φ (no grain counted) gives a `RuntimeWarning` naming the grains left out and
+        why. Grain–wall contacts don't count in Z.
+        """
         x = np.asarray(self.state.x)
         active = np.asarray(self.state.active)
         radius = np.asarray(self.templates.radius)[np.asarray(self.state.template)]
+        touching_wall = self.touching_wall()
         sel = measure.rve(x, active, diameter=rve_diameter, box=self.box, radius=radius,
-                          wall_margin=wall_margin, touching_wall=self.touching_wall())
+                          wall_margin=wall_margin, touching_wall=touching_wall)
         nodes, mask = self.world_nodes()
         areas = np.asarray(self.templates.volume)[np.asarray(self.state.template)]
         pf = measure.packing_fraction(nodes, mask, areas, sel, centroids=x, box=self.box)
         pairs = self.touching_pairs()
         z = measure.coordination_number(pairs, self.n_grains, sel)
-        return {"phi": float(pf.phi), "Z": z, "n_rve": int(sel.sum()),
-                "n_phi": int(pf.n_counted), "n_phi_excluded": int(pf.n_excluded),
-                "rve_diameter": float(rve_diameter)}
+        core = measure.core_region(x, self.box, radius=radius, active=active, volume=areas,
+                                   margin=core_margin)
+        pf_core = (measure.packing_fraction(nodes, mask, areas, core.selection, centroids=x,
+                                            box=self.box) if core.n else None)
+        phi_core = float("nan") if pf_core is None else float(pf_core.phi)
+        out = {"phi": float(pf.phi), "Z": z, "n_rve": int(sel.sum()),
+               "n_phi": int(pf.n_counted), "n_phi_excluded": int(pf.n_excluded),
+               "rve_diameter": float(rve_diameter),
+               "phi_core": phi_core,
+               "Z_core": measure.coordination_number(pairs, self.n_grains, core.selection),
+               "n_core": core.n, "n_core_phi": 0 if pf_core is None else int(pf_core.n_counted),
+               "n_core_phi_excluded": 0 if pf_core is None else int(pf_core.n_excluded),
+               "core_margin": core.margin, "core_lower": core.lower.tolist(),
+               "core_upper": core.upper.tolist(), "free_surface": core.surface}
+        self._warn_nan(out, x, active, sel, pf, core, pf_core, touching_wall, rve_diameter,
+                       wall_margin, radius)
+        return out
+
+    def _warn_nan(self, out, x, active, sel, pf, core, pf_core, touching_wall, rve_diameter,
+                  wall_margin, radius):
+        """The RuntimeWarnings of `measure`: which grains a NaN φ left out, and why."""
+        import warnings
+
+        d = x.shape[1]
+        core_line = (f"the core measure gives phi_core = {out['phi_core']:.4f} over "
+                     f"{out['n_core_phi']} grains ({core.describe()})")
+        if np.isnan(out["phi"]):
+            ball = measure.rve(x, active, diameter=rve_diameter)  # centroid in the ball only
+            clear = measure.rve(x, active, diameter=rve_diameter, box=self.box, radius=radius,
+                                wall_margin=wall_margin)
+            why = measure.exclusions(ball, pf, near_wall=ball & ~clear,
+                                     touching_wall=ball & clear & touching_wall)
+            where = (f"the RVE ({'circle' if d == 2 else 'sphere'} of diameter {rve_diameter:g} m "
+                     f"about the mean centroid)")
+            cause = (f"no active grain has its centroid in {where}" if not ball.any() else
+                     f"none of the {int(ball.sum())} active grains with centroid in {where} has a "
+                     f"closed set-Voronoi cell away from the walls: {why.summary()}")
+            warnings.warn(f"phi is NaN: {cause}; " + (core_line if np.isfinite(out["phi_core"]) else
+                          "the core region gives no phi either (next warning)"),
+                          RuntimeWarning, stacklevel=3)
+        if np.isnan(out["phi_core"]):
+            if core.n == 0:
+                cause = (f"no grain's bounding sphere keeps {core.margin:.3g} m from every wall "
+                         f"and from the free surface (the packing is "
+                         f"{core.surface - float(self.box[0, -1]):.3g} m tall, the box "
+                         f"{float(np.min(self.box[1, :-1] - self.box[0, :-1])):.3g} m wide; a core "
+                         "grain needs about 3 grain diameters both ways): use more grains, a "
+                         "wider box or a smaller core_margin")
+            else:
+                why = measure.exclusions(core.selection, pf_core)
+                cause = f"no grain of the core has a closed set-Voronoi cell: {why.summary()}"
+            warnings.warn(f"phi_core is NaN: {core.describe()}; {cause}", RuntimeWarning,
+                          stacklevel=3)
 
 
 def gas_state(templates, counts, setup: Pluviation, *, seed: int):
