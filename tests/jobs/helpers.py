@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-#: 12 grains (6 disks, 6 ellipses) in a 9 m box, two seeds: seed 0 comes to rest (after 700
-#: steps at float64), seed 2 does not before max_steps (an ellipse keeps rocking: the
-#: unbalanced-force ratio stays ≈ 0.1), so both endings of a packing are exercised; a
-#: checkpoint every 200 steps. φ of the one or two closed set-Voronoi cells in the RVE.
+#: 12 grains (6 disks, 6 ellipses) in a 9 m box, two seeds: seed 0 comes to rest (after 1,100
+#: steps in the tests' float64), seed 2 does not before max_steps = 1,500 (a grain keeps
+#: rocking: the unbalanced-force ratio stays ≈ 0.1), so both endings of a packing are
+#: exercised; a checkpoint every 200 steps. φ of the one or two closed set-Voronoi cells in the RVE.
 CONFIG = """job: packing
 seeds: [0, 2]
 shapes:
