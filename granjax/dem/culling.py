@@ -186,9 +186,12 @@ def _node_test(p, nmask, dvec, reach, cover):
 
 
 def count_culled(state, pairs, templates, smooth_margin: float = 0.0, period=None,
-                 one_sided: bool = False):
-    """(blocks, nodes) that survive the narrow phase's culling (sizes its two buffers)."""
-    shift = None if period is None else pair_shift(state.x, pairs, period)
+                 one_sided: bool = False, shift=None):
+    """(blocks, nodes) that survive the narrow phase's culling (sizes its two buffers).
+    ``shift`` [P, d]: the pairs' image shifts where the cell is not ``period`` (see
+    `granjax.dem.narrow.narrow_phase`)."""
+    if shift is None and period is not None:
+        shift = pair_shift(state.x, pairs, period)
     bmask, pf = cull_blocks(state, pairs, templates, frames(state), smooth_margin, shift,
                             one_sided)
     tq, dvec, reach, cover = pf.t_query, pf.dvec, pf.reach, pf.cover

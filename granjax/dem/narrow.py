@@ -137,7 +137,7 @@ def _node_list(state, contacts: Contacts, templates, params, margin, pshift, one
         lambda old: old, nl)
 
 
-def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
+def narrow_phase(state, contacts: Contacts, templates, params, shift=None) -> PairGeometry:
     """Elastic normal contact of every candidate pair (node or point law; capabilities D1–D2).
 
     The nodes evaluated are those of ``contacts.nodes`` (a `NodeList` culled with an extra
@@ -148,11 +148,18 @@ def narrow_phase(state, contacts: Contacts, templates, params) -> PairGeometry:
     ``law="master_slave"`` culls in only each pair's slave direction
     (`granjax.dem.culling.slave_direction`); a list culled for the other rule is culled
     afresh.
+
+    ``shift`` [P, d]: the image shift of every pair (j acts from x_j + shift), given by a
+    caller whose periodic cell is not the static ``params.period`` (e.g. a cell whose size
+    is a degree of freedom, `granjax.design`); None: `pair_shift` of ``params.period``.
     """
     rot = frames(state)
     margin = SOFT_MARGIN * params.smooth_eps
-    periodic = params.period is not None
-    shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
+    if shift is None:
+        periodic = params.period is not None
+        shift = pair_shift(state.x, contacts.pairs, params.period)  # zeros if not periodic
+    else:
+        periodic = True
     pshift = shift if periodic else None
     p = contacts.pairs.shape[0]
     d = state.dim

@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ContourTopology", "contour_points", "contour_topology", "polygon_properties", "smooth_template"]
+__all__ = ["ContourTopology", "contour_points", "contour_topology", "polygon_properties", "polygon_template",
+           "smooth_template"]
 
 
 class ContourTopology(NamedTuple):
@@ -147,21 +148,36 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
     ``pixel_size`` centred on the centroid, area / mass / polar inertia /
     bounding radius from the polygon, culling radius = bounding radius + h √2 / 2
     (proven below). The topology is taken from the image
-    (host) unless given. Differentiable almost everywhere (the min in Φ and
-    the arc-length resampling have kinks where the nearest segment or the
-    segment holding a node changes). Capabilities G5, V4.
+    (host) unless given. The polygon → template step is `polygon_template`. Capabilities G5, V4.
     """
-    from granjax.shape.templates import GrainTemplates
-
-    if pixel_size <= 0 or n_nodes < 8 or grid_size < 8 or density <= 0:
-        raise ValueError(f"need pixel_size > 0, n_nodes >= 8, grid_size >= 8, density > 0; got "
-                         f"{pixel_size}, {n_nodes}, {grid_size}, {density}")
+    if pixel_size <= 0:
+        raise ValueError(f"need pixel_size > 0, got {pixel_size}")
     image = jnp.asarray(image)
     if topology is None and isinstance(image, jax.core.Tracer):
         raise ValueError("smooth_template under jax.grad / jit needs topology=contour_topology(image) "
                          "computed outside the transformation (the contour topology is host-side)")
     topo = contour_topology(np.asarray(jax.lax.stop_gradient(image)), level=level) if topology is None else topology
     poly = contour_points(image, topo, level=level, pixel_size=pixel_size)
+    return polygon_template(poly, spacing=pixel_size, n_nodes=n_nodes, grid_size=grid_size,
+                            density=density)
+
+
+def polygon_template(poly, *, spacing: float, n_nodes: int = 128, grid_size: int = 72,
+                     density: float = 2650.0):
+    """A `GrainTemplates` (T = 1) from a CCW polygon [n, 2] (world frame, any position and
+    orientation), every array a differentiable function of the vertices: the body frame puts
+    the centroid at 0 and the major principal axis along x; ``n_nodes`` nodes equally spaced
+    in arc length carry equal weights (the perimeter / n); Φ is the exact signed distance to
+    the polygon on a ``grid_size``² grid of ``spacing``; area / mass / polar inertia /
+    bounding radius from the polygon; culling radius = bounding radius + h √2 / 2 (proven
+    below). Differentiable almost everywhere (the min in Φ and the arc-length resampling
+    have kinks where the nearest segment or the segment holding a node changes)."""
+    from granjax.shape.templates import GrainTemplates
+
+    if spacing <= 0 or n_nodes < 8 or grid_size < 8 or density <= 0:
+        raise ValueError(f"need spacing > 0, n_nodes >= 8, grid_size >= 8, density > 0; got "
+                         f"{spacing}, {n_nodes}, {grid_size}, {density}")
+    poly = jnp.asarray(poly)
     props = polygon_properties(poly)
     J = props["J"]
     num, den = 2 * J[0, 1], J[0, 0] - J[1, 1]
@@ -171,7 +187,7 @@ def smooth_template(image, *, pixel_size: float = 0.045, n_nodes: int = 128, gri
     rot = jnp.array([[c, s], [-s, c]])  # world → body: rotate by −angle
     body = (poly - props["centroid"]) @ rot.T
     nodes, length = _resample(body, n_nodes)
-    h = jnp.asarray(pixel_size, dtype=poly.dtype)
+    h = jnp.asarray(spacing, dtype=poly.dtype)
     ax = (jnp.arange(grid_size) - (grid_size - 1) / 2) * h
     gx, gy = jnp.meshgrid(ax, ax, indexing="ij")
     phi = _signed_distance(body, jnp.stack([gx.ravel(), gy.ravel()], 1)).reshape(grid_size, grid_size)

@@ -1,0 +1,12 @@
+"""Shape design: packings whose measures are differentiable functions of grain shape.
+
+`jam` makes a jammed packing in a periodic cell under a prescribed pressure (FIRE 2.0 on the
+enthalpy, the cell size a degree of freedom); `measures` gives φ, Z, the pressure and the
+stress. Capabilities O1–O3, D10 (docs/capabilities.md); choices: docs/design.md.
+"""
+
+from granjax.design.fire import FireParams, FireState, fire_init, fire_run, fire_step
+from granjax.design.jam import JamSetup, Jammed, jam, measures
+
+__all__ = ["FireParams", "FireState", "JamSetup", "Jammed", "fire_init", "fire_run", "fire_step",
+           "jam", "measures"]
