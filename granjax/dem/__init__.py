@@ -1,7 +1,9 @@
 """LS-DEM engine for level-set grains in 2D and 3D, one code path (capabilities D1–D8, D10).
 
-Public API: `State`, `Params` (`make_params`), `init_state`, `step`, `run` (with its
-options `Rest`, `Checks`, `Capacities` and its outcome `RunInfo` / `RunStatus`), `remove`,
+Public API: `State`, `Params` (`make_params`), `init_state`, `step` (`checked_step`,
+`check_contacts`: its contract kept on the host, `ContactOverflowError`), `run` (with its
+options `Rest`, `Checks`, `Capacities`, its outcome `RunInfo` / `RunStatus` and its
+`RunawayError`), `remove`,
 `contact_forces`, `kinetic_energy`, `grain_stress` / `average_stress` (Love–Weber, D7);
 contact lists `Contacts` / `BroadPhase`; walls under `granjax.dem.walls`; periodic
 boundaries with `make_params(..., period=..., origin=...)` (minimum image;
@@ -17,15 +19,16 @@ time step, forces), `run` (the driver), `walls`, `periodic`, `stress`.
 from granjax.dem import periodic, walls
 from granjax.dem.broad import BroadPhase
 from granjax.dem.contacts import Capacities, Contacts, Needs
-from granjax.dem.run import Checks, Rest, RunInfo, RunStatus, run, unbalanced_force_ratio
+from granjax.dem.run import (Checks, ContactOverflowError, Rest, RunawayError, RunInfo, RunStatus,
+                             check_contacts, checked_step, run, unbalanced_force_ratio)
 from granjax.dem.state import Params, State, init_state, kinetic_energy, make_params, momentum, remove
 from granjax.dem.step import ContactForces, contact_forces, critical_dt, energy, refresh_forces, step
 from granjax.dem.stress import average_stress, grain_stress
 
 __all__ = [
-    "BroadPhase", "Capacities", "Checks", "ContactForces", "Contacts", "Needs", "Params",
-    "Rest", "RunInfo", "RunStatus", "State", "average_stress", "contact_forces",
-    "critical_dt", "energy", "grain_stress", "init_state", "kinetic_energy", "make_params",
-    "momentum", "periodic", "refresh_forces", "remove", "run", "step",
-    "unbalanced_force_ratio", "walls",
+    "BroadPhase", "Capacities", "Checks", "ContactForces", "ContactOverflowError", "Contacts",
+    "Needs", "Params", "Rest", "RunInfo", "RunStatus", "RunawayError", "State",
+    "average_stress", "check_contacts", "checked_step", "contact_forces", "critical_dt",
+    "energy", "grain_stress", "init_state", "kinetic_energy", "make_params", "momentum",
+    "periodic", "refresh_forces", "remove", "run", "step", "unbalanced_force_ratio", "walls",
 ]

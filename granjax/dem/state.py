@@ -179,6 +179,8 @@ def init_state(x, templates, *, orientation=None, template=None, v=None, w=None,
     if x.ndim != 2 or x.shape[1] not in (2, 3):
         raise ValueError(f"x must be [N, d] with d = 2 or 3, got shape {x.shape}")
     n, d = x.shape
+    if n == 0:
+        raise ValueError(f"x has no grains (shape {x.shape}): a state needs at least one grain")
     if templates.dim != d:
         raise ValueError(f"positions are {d}-D but the templates are {templates.dim}-D "
                          "(mixed dimensions)")
@@ -214,18 +216,55 @@ def init_state(x, templates, *, orientation=None, template=None, v=None, w=None,
                  time=jnp.zeros(()))
 
 
+def grain_indices(state: State, indices) -> np.ndarray:
+    """[K] int64 grain indices from ``indices``: integers (a scalar or a 1-D sequence, each in
+    [0, N)) or an [N] bool mask (True: selected). Anything else is an error: a bool mask of
+    another length, floats (not truncated), 2-D arrays, negative or too large indices."""
+    n = state.n_grains
+    arr = np.asarray(indices)
+    if arr.dtype == bool:
+        if arr.shape != (n,):
+            raise ValueError(f"a boolean mask of grains must have shape ({n},), got {arr.shape}")
+        return np.flatnonzero(arr).astype(np.int64)
+    if arr.size == 0 and arr.ndim == 1:  # [] (numpy reads it as float64)
+        return np.zeros(0, np.int64)
+    if arr.dtype.kind not in "iu":
+        raise TypeError(f"grain indices must be integers or an [{n}] bool mask, got dtype "
+                        f"{arr.dtype} ({indices!r:.80})")
+    if arr.ndim > 1:
+        raise ValueError(f"grain indices must be a scalar or 1-D, got shape {arr.shape}")
+    idx = np.atleast_1d(arr).astype(np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"grain indices must be in [0, {n}), got {idx.min()}..{idx.max()}")
+    return idx
+
+
 def remove(state: State, indices) -> State:
-    """Deactivate grains ``indices`` (capabilities D5): same shapes, so nothing recompiles."""
-    idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
-    if idx.size and (idx.min() < 0 or idx.max() >= state.n_grains):
-        raise ValueError(f"indices must be in [0, {state.n_grains}), got {idx.min()}..{idx.max()}")
+    """Deactivate grains (capabilities D5): same shapes, so nothing recompiles.
+
+    ``indices``: integer indices (a scalar or 1-D, in [0, N)) or an [N] bool mask (True:
+    removed); floats, masks of another length and other inputs raise (`grain_indices`)."""
+    idx = grain_indices(state, indices)
+    if not idx.size:
+        return state
     active = state.active.at[idx].set(False)
     keep = active[:, None]
     return state.replace(active=active, v=jnp.where(keep, state.v, 0.0),
                          w=jnp.where(active if state.dim == 2 else keep, state.w, 0.0),
                          force=jnp.where(keep, state.force, 0.0),
-                         torque=jnp.where(active if state.dim == 2 else keep, state.torque, 0.0)
-                         ) if idx.size else state
+                         torque=jnp.where(active if state.dim == 2 else keep, state.torque, 0.0))
+
+
+def check_templates(templates) -> None:
+    """ValueError naming the template and the quantity where a mass, inertia, volume or
+    bounding radius is not finite and > 0 (the engine divides by them)."""
+    for name in ("mass", "inertia", "volume", "radius"):
+        a = np.asarray(getattr(templates, name), dtype=np.float64)
+        bad = ~(np.isfinite(a) & (a > 0))
+        if bad.any():
+            t = int(np.flatnonzero(bad.reshape(a.shape[0], -1).any(1))[0])
+            raise ValueError(f"template {t} has {name} {a[t].tolist()}: the engine needs every "
+                             f"template's mass, inertia, volume and radius finite and > 0")
 
 
 def kinetic_energy(state: State, templates) -> jnp.ndarray:

@@ -30,7 +30,7 @@ from granjax.dem.contacts import Contacts, PairGeometry
 from granjax.dem.narrow import narrow_phase, wall_phase
 from granjax.dem.integrate import (cross, drift_rotation, kick_rotation, omega_cross,
                                    world_angular_velocity)
-from granjax.dem.state import Params, State
+from granjax.dem.state import Params, State, check_templates
 
 
 @struct.dataclass
@@ -250,7 +250,28 @@ def unbalanced_ratio(f_c, state: State, templates, params: Params, cf: ContactFo
 
 
 def step(state: State, contacts: Contacts, templates, params: Params):
-    """Advance one time step (velocity Verlet); returns (state, contacts). Pure, jittable."""
+    """Advance one time step (velocity Verlet); returns (state, contacts). Pure, jittable.
+
+    The contract (what `granjax.dem.run` does for you, and a loop of your own over `step`
+    must do): `step` checks nothing and grows nothing, it sets two flags on the returned
+    contacts, both sticky until the next `BroadPhase.build`:
+
+    * ``contacts.overflow``: a buffer was too small in this step or an earlier one since
+      the build (``contacts.needs`` holds what each needed, ``contacts.capacities`` what it
+      has); the contacts beyond a capacity were **dropped** from the forces, so every step
+      from the first overflowing one is wrong. Grow the buffers
+      (``broad_phase.grow(contacts.needs.to_host())``), rebuild the list at the state
+      *before* that step and redo the steps, as `run` does.
+    * ``contacts.stale``: a grain moved more than half the skin since the build; the pair
+      list may miss pairs from now on: rebuild it (``broad_phase.build(state, params,
+      old=contacts)``, which carries the tangential history over) before the next step.
+      The node and wall lists are rebuilt inside `step` itself.
+
+    `granjax.dem.checked_step` is `step` with this contract kept on the host (it raises,
+    or with a ``broad_phase`` grows and rebuilds as `run` does); inside a jitted loop, test
+    the flags after the loop (`granjax.dem.check_contacts`). Nor does `step` check the
+    time step, NaN/Inf or runaway motion; `run` does (`granjax.dem.Checks`).
+    """
     return step_with_forces(state, contacts, templates, params)[:2]
 
 
@@ -316,6 +337,7 @@ def critical_dt(templates, params: Params, *, contact_fraction: float = 0.1) -> 
     of two equal grains plus the rotation a contact at the bounding radius
     drives). Also dt < 2/γ for the global viscous damping.
     """
+    check_templates(templates)  # (a ValueError naming the template, not a ZeroDivisionError)
     m = float(np.min(np.asarray(templates.mass)))
     inertia = float(np.min(np.asarray(templates.inertia)))
     r = float(np.max(np.asarray(templates.radius)))
