@@ -6,7 +6,8 @@ stress. Capabilities O1–O3, D10 (docs/capabilities.md); choices: docs/design.m
 """
 
 from granjax.design.fire import FireParams, FireState, fire_init, fire_run, fire_step
-from granjax.design.jam import JamSetup, Jammed, jam, measures
+from granjax.design.jam import JamSetup, Jammed, jam
+from granjax.design.measures import measures
 
 __all__ = ["FireParams", "FireState", "JamSetup", "Jammed", "fire_init", "fire_run", "fire_step",
            "jam", "measures"]

@@ -182,7 +182,7 @@ class DifferentiableJam:
                                  f"(residuals {jammed.residual}); raise JamSetup.max_steps or "
                                  "the pressure")
         self.last = jammed
-        from granjax.design.jam import measures
+        from granjax.design.measures import measures
 
         mm = measures(jammed)
         dtype = jammed.state.x.dtype
