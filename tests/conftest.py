@@ -53,6 +53,15 @@ def rng():
 
 
 @pytest.fixture(autouse=True)
+def _private_job_registry(monkeypatch):
+    """Jobs a test registers (toy plug-ins) go into a copy of the registry and leave with the test,
+    so that tests listing exactly the built-in jobs see no others."""
+    from granjax.jobs import registry
+
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+
+
+@pytest.fixture(autouse=True)
 def _keep_compiled_programs(monkeypatch):
     """No eviction of compiled engine programs inside tests.
 

@@ -67,6 +67,7 @@ def walk(cfg, run, progress):
 
 @pytest.fixture
 def toy_module(tmp_path, monkeypatch):
+    monkeypatch.delitem(sys.modules, "granjax_toy_walk", raising=False)  # registers again
     mod = tmp_path / "mods"
     mod.mkdir()
     (mod / "granjax_toy_walk.py").write_text(TOY)
