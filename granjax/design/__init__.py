@@ -2,12 +2,15 @@
 
 `jam` makes a jammed packing in a periodic cell under a prescribed pressure (FIRE 2.0 on the
 enthalpy, the cell size a degree of freedom); `measures` gives φ, Z, the pressure and the
-stress. Capabilities O1–O3, D10 (docs/capabilities.md); choices: docs/design.md.
+stress; `optimize` searches a box of shape parameters by gradient (through the implicit
+gradient of `granjax.design.implicit.DifferentiableJam`), GA or Gaussian-process surrogate.
+Capabilities O1–O3, D10 (docs/capabilities.md); choices: docs/design.md.
 """
 
 from granjax.design.fire import FireParams, FireState, fire_init, fire_run, fire_step
 from granjax.design.jam import JamSetup, Jammed, jam
 from granjax.design.measures import measures
+from granjax.design.optimize import Objective, OptResult, Space, fit_gp, optimize
 
-__all__ = ["FireParams", "FireState", "JamSetup", "Jammed", "fire_init", "fire_run", "fire_step",
-           "jam", "measures"]
+__all__ = ["FireParams", "FireState", "JamSetup", "Jammed", "Objective", "OptResult", "Space",
+           "fire_init", "fire_run", "fire_step", "fit_gp", "jam", "measures", "optimize"]
