@@ -13,14 +13,15 @@ Modules, one concept each: `state` (State, Params), `contacts` (the contact list
 buffers), `broad` (jax-md candidates → pair list), `sizing` (buffer-size rules), `culling`
 (node and wall lists), `lookup` (level-set lookups), `narrow` (narrow and wall phases),
 `laws` (contact laws, restitution → damping), `integrate` (rotations, Verlet), `step` (one
-time step, forces), `run` (the driver), `walls`, `periodic`, `stress`.
+time step, forces), `run` (the driver), `guards` (the run's checks: inputs, overlaps,
+runaways, buffer bounds, overflows), `walls`, `periodic`, `stress`.
 """
 
 from granjax.dem import periodic, walls
 from granjax.dem.broad import BroadPhase
 from granjax.dem.contacts import Capacities, Contacts, Needs
-from granjax.dem.run import (Checks, ContactOverflowError, Rest, RunawayError, RunInfo, RunStatus,
-                             check_contacts, checked_step, run, unbalanced_force_ratio)
+from granjax.dem.guards import Checks, ContactOverflowError, RunawayError, check_contacts
+from granjax.dem.run import Rest, RunInfo, RunStatus, checked_step, run, unbalanced_force_ratio
 from granjax.dem.state import Params, State, init_state, kinetic_energy, make_params, momentum, remove
 from granjax.dem.step import ContactForces, contact_forces, critical_dt, energy, refresh_forces, step
 from granjax.dem.stress import average_stress, grain_stress
