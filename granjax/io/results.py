@@ -15,17 +15,16 @@ A run folder holds one run of one job::
       checkpoints/    ckpt_<step>.npz (or a job's own names, e.g. seed<k>.npz) of the
                       simulation state (for resume)
 
-Every file is written atomically: the bytes go to a temporary file in the same
-folder (named ``.<name>.<random>.tmp``), are flushed and fsynced, and the
-temporary file is renamed over the target with `os.replace`. A crash mid-write
-leaves the previous complete file (or none) plus at most a stray ``.tmp`` file,
-never a truncated file under the real name. `load_run` ignores temporary files.
-Files get the mode the process's umask gives a new file (``0o666 & ~umask``), as
-``open()`` would, not the 0600 of a bare temporary file.
+Every file is written atomically (`granjax.io.atomic`: a temporary file in the same
+folder, fsynced, renamed over the target with `os.replace`): a crash mid-write leaves
+the previous complete file (or none) plus at most a stray ``.tmp`` file, never a
+truncated file under the real name. `load_run` ignores temporary files.
 
 Checkpoints are npz files of a pytree's leaves with their key paths
-(`save_pytree` / `load_pytree`): loading checks every leaf's path, shape and
-dtype against a template and names the first that differs.
+(`granjax.io.checkpoints`: `save_pytree` / `load_pytree`): loading checks every leaf's
+path, shape and dtype against a template and names the first that differs.
+
+The names of `granjax.io.atomic` and `granjax.io.checkpoints` are importable from here too.
 """
 
 from __future__ import annotations
@@ -34,19 +33,21 @@ import contextlib
 import datetime as _dt
 import io
 import json
-import math
 import os
 import platform
 import re
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
+
+from granjax.io.atomic import atomic_write, to_jsonable, utc_now, write_json
+from granjax.io.checkpoints import (CheckpointMismatch, latest_checkpoint, load_checkpoint, load_pytree,
+                                    read_pytree_meta, save_checkpoint, save_pytree)
 
 __all__ = [
     "FINISHED", "STATUSES", "CheckpointMismatch", "Run", "RunFolder", "atomic_write", "create_run",
@@ -62,85 +63,6 @@ STATUSES = ("running", "complete", "not_at_rest", "failed", "interrupted")
 FINISHED = ("complete", "not_at_rest")
 _PACKAGES = ("granjax", "jax", "jaxlib", "flax", "optax", "jax-md", "orbax-checkpoint", "numpy",
              "scipy", "shapely", "scikit-image", "matplotlib", "deap", "pyyaml", "filelock", "tqdm")
-
-
-# --------------------------------------------------------------------------- atomic writes
-
-
-def _umask() -> int:
-    """The process's umask (read without changing it where /proc allows; else set and restored)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    old = os.umask(0o022)
-    os.umask(old)
-    return old
-
-
-def atomic_write(path: str | Path, writer: Callable[[Any], None] | bytes | str, *, binary: bool = True) -> Path:
-    """Write a file atomically: temp file in the same folder, fsync, `os.replace`.
-
-    ``writer`` is the content (bytes / str) or a function that writes to the
-    open file object. On any exception the temp file is removed and the target
-    is left as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # what open() would give a new file (mkstemp: 0600)
-        with os.fdopen(fd, "wb" if binary else "w") as f:
-            if callable(writer):
-                writer(f)
-            else:
-                f.write(writer)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Plain JSON data from numpy / JAX scalars and arrays, tuples, Paths, dataclasses.
-
-    Non-finite floats (NaN, ±inf) become null so that the file is strict JSON.
-    """
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if hasattr(obj, "__dataclass_fields__"):
-        return {k: to_jsonable(getattr(obj, k)) for k in obj.__dataclass_fields__}
-    if hasattr(obj, "shape") and hasattr(obj, "dtype"):
-        return to_jsonable(np.asarray(obj).tolist())
-    return obj
-
-
-def write_json(path: str | Path, data: Any) -> Path:
-    """Atomically write strict JSON (see `to_jsonable`)."""
-    text = json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n"
-    return atomic_write(path, text.encode())
-
-
-def utc_now() -> str:
-    """The current UTC time as ISO 8601 to the second (the record's time stamps)."""
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 # --------------------------------------------------------------------------- environment
@@ -175,154 +97,6 @@ def device_info() -> dict[str, Any]:
     except Exception as err:  # a broken accelerator setup must not stop the record being written
         info["backend_error"] = repr(err)
     return info
-
-
-# --------------------------------------------------------------------------- checkpoints
-
-_CKPT = re.compile(r"ckpt_(\d+)\.npz")
-
-
-def _is_key(leaf) -> bool:
-    try:
-        import jax
-
-        return jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
-    except (AttributeError, TypeError):
-        return False
-
-
-class CheckpointMismatch(ValueError):
-    """A checkpoint does not fit what it is restored into (a leaf's path, shape or dtype, or
-    the config it was written for); the message names the file and the first difference."""
-
-
-def save_pytree(path: str | Path, pytree: Any, meta: Mapping[str, Any] | None = None) -> Path:
-    """Save a pytree's leaves with their key paths (and JSON ``meta``) as one npz, atomically.
-
-    Leaves are stored in flattening order (``leaf_0`` …) beside ``__paths__`` (their key
-    paths) and ``__keys__`` (which are typed PRNG keys, stored as their key data). `load_pytree`
-    restores it into a template of the same structure and checks every leaf.
-    """
-    import jax
-
-    flat, _ = jax.tree_util.tree_flatten_with_path(pytree)
-    arrays = {"__paths__": np.asarray([jax.tree_util.keystr(p) for p, _ in flat], dtype=str),
-              "__keys__": np.asarray([_is_key(v) for _, v in flat], dtype=bool),
-              "__meta__": np.asarray(json.dumps(to_jsonable(dict(meta or {})), allow_nan=False))}
-    for i, (_, leaf) in enumerate(flat):
-        arrays[f"leaf_{i}"] = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
-    return atomic_write(path, lambda f: np.savez(f, **arrays))
-
-
-def _read_npz(path: Path) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise
-    except Exception as err:  # a zip that is not one, a truncated copy made by hand, …
-        raise CheckpointMismatch(f"checkpoint {path} cannot be read: {type(err).__name__}: {err}") from None
-
-
-def read_pytree_meta(path: str | Path) -> dict[str, Any]:
-    """The ``meta`` dict a `save_pytree` file was written with ({} if none)."""
-    stored = _read_npz(Path(path))
-    return json.loads(str(stored["__meta__"])) if "__meta__" in stored else {}
-
-
-def load_pytree(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
-    """Load a `save_pytree` / `save_checkpoint` file into the structure of ``template`` → (pytree, meta).
-
-    Every leaf must match the template leaf's key path (where the file records paths),
-    shape and dtype: `CheckpointMismatch` (a ValueError) names the file and the first leaf
-    that does not. Leaves come back as JAX arrays where the template has JAX arrays or
-    ``jax.ShapeDtypeStruct``, numpy arrays where it has numpy arrays, Python scalars where
-    it has Python scalars.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    path = Path(path)
-    stored = _read_npz(path)
-    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    n = sum(1 for k in stored if k.startswith("leaf_"))
-    if n != len(flat):
-        raise CheckpointMismatch(f"checkpoint {path} has {n} leaves, the template has {len(flat)}")
-    paths = stored.get("__paths__")
-    leaves = []
-    for i, (kp, ref) in enumerate(flat):
-        val = stored[f"leaf_{i}"]
-        name = jax.tree_util.keystr(kp) or "<root>"
-        if paths is not None and str(paths[i]) != jax.tree_util.keystr(kp):
-            raise CheckpointMismatch(f"checkpoint {path}: leaf {i} is {str(paths[i]) or '<root>'}, "
-                                     f"the template's is {name}")
-        if _is_key(ref):
-            ref_data = jax.random.key_data(ref)
-            if val.shape != ref_data.shape or val.dtype != ref_data.dtype:
-                raise CheckpointMismatch(f"checkpoint {path} leaf {name}: key data {val.shape} {val.dtype} "
-                                         f"does not match the template's {ref_data.shape} {ref_data.dtype}")
-            leaves.append(jax.random.wrap_key_data(jnp.asarray(val), impl=jax.random.key_impl(ref)))
-            continue
-        if isinstance(ref, jax.ShapeDtypeStruct):
-            shape, dtype = tuple(ref.shape), np.dtype(ref.dtype)
-        else:
-            ref_arr = np.asarray(ref)
-            shape, dtype = ref_arr.shape, ref_arr.dtype
-        if val.shape != shape or val.dtype != dtype:
-            raise CheckpointMismatch(f"checkpoint {path} leaf {name}: stored {val.shape} {val.dtype} does "
-                                     f"not match the template's {shape} {dtype}")
-        if isinstance(ref, (jax.Array, jax.ShapeDtypeStruct)):
-            leaves.append(jnp.asarray(val))
-        elif isinstance(ref, np.ndarray):
-            leaves.append(val)
-        else:
-            leaves.append(val.item())
-    meta = json.loads(str(stored["__meta__"])) if "__meta__" in stored else {}
-    if "__step__" in stored and "step" not in meta:  # the checkpoints of granjax before the meta
-        meta["step"] = int(stored["__step__"])
-    return jax.tree_util.tree_unflatten(treedef, leaves), meta
-
-
-def save_checkpoint(directory: str | Path, pytree: Any, step: int, *, keep: int | None = 3) -> Path:
-    """Save a state pytree as ``directory/ckpt_<step>.npz`` (atomic); keep the newest ``keep``.
-
-    The file is a `save_pytree` file with the step in its meta; reload with
-    `load_checkpoint` and a template pytree of the same structure (X3).
-    """
-    if step < 0:
-        raise ValueError(f"checkpoint step must be >= 0, got {step}")
-    if keep is not None and keep < 1:
-        raise ValueError(f"keep must be >= 1 or None, got {keep}")
-    directory = Path(directory)
-    path = save_pytree(directory / f"ckpt_{step:010d}.npz", pytree, {"step": int(step)})
-    if keep is not None:
-        for old in _checkpoints(directory)[:-keep]:
-            with contextlib.suppress(FileNotFoundError):
-                old[1].unlink()
-    return path
-
-
-def _checkpoints(directory: Path) -> list[tuple[int, Path]]:
-    if not directory.is_dir():
-        return []
-    found = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _CKPT.fullmatch(p.name))]
-    return sorted(found)
-
-
-def latest_checkpoint(directory: str | Path) -> Path | None:
-    """Path of the checkpoint with the highest step in ``directory`` (None if there is none)."""
-    found = _checkpoints(Path(directory))
-    return found[-1][1] if found else None
-
-
-def load_checkpoint(path: str | Path, template: Any) -> tuple[Any, int]:
-    """Load a checkpoint into the structure of ``template`` → (pytree, step).
-
-    Every leaf must match the template leaf's path, shape and dtype (`load_pytree`: a clear
-    `CheckpointMismatch`, a ValueError, names the first that does not).
-    """
-    tree, meta = load_pytree(path, template)
-    return tree, int(meta.get("step", -1))
 
 
 # --------------------------------------------------------------------------- run folders

@@ -35,7 +35,8 @@ def _imports(tree: ast.AST, skip_function: str | None = None) -> list[tuple[int,
 
 def test_io_imports_no_higher_floor():
     files = sorted(IO.glob("*.py"))
-    assert {p.name for p in files} == {"__init__.py", "config.py", "results.py", "sources.py", "vtk.py"}
+    assert {p.name for p in files} == {"__init__.py", "atomic.py", "checkpoints.py", "config.py",
+                                       "results.py", "sources.py", "vtk.py"}
     bad = []
     for p in files:
         for line, mod in _imports(ast.parse(p.read_text())):
