@@ -1,5 +1,11 @@
-"""Packing studies: pluviation setups and mesoscale measures (φ, Z, RVE; capabilities P1–P5)."""
+"""Packing studies: pluviation setups and mesoscale measures (φ, Z, RVE; capabilities P1–P5).
 
+Modules: `pluviation` (the setups and runs), `measure` (RVE, Z, RVE study, exclusions;
+re-exports the rest), `voronoi` (set-Voronoi φ), `core` (the core region away from walls and
+the free surface), `inputs` (the measures' shared input checks).
+"""
+
+from granjax.packing.core import CoreRegion, core_region, free_surface_height
 from granjax.packing.measure import (
     PackingFraction,
     RVEStudy,
@@ -14,6 +20,6 @@ from granjax.packing.pluviation import Packing, Pluviation, PluviationCheckpoint
 
 __all__ = [
     "PackingFraction", "RVEStudy", "contact_degree", "coordination_number", "packing_fraction",
-    "rve", "rve_study", "world_nodes", "Packing", "Pluviation", "PluviationCheckpoint",
-    "gas_state", "pluviate",
+    "rve", "rve_study", "world_nodes", "CoreRegion", "core_region", "free_surface_height",
+    "Packing", "Pluviation", "PluviationCheckpoint", "gas_state", "pluviate",
 ]

@@ -13,14 +13,22 @@ wall or the free surface (φ = NaN): `core_region`, the grains at least one mean
 diameter away from every wall and from the free surface, whose set-Voronoi cells
 (`packing_fraction` with that selection) are closed by neighbours on all sides.
 `exclusions` says which grains of a selection were left out of φ and why.
+
+Here: `world_nodes`, `rve`, `exclusions`, `contact_degree` / `coordination_number` (Z) and
+`rve_study`. The set-Voronoi φ (`packing_fraction`, `PackingFraction`) lives in
+`granjax.packing.voronoi`, the core region (`core_region`, `CoreRegion`,
+`free_surface_height`) in `granjax.packing.core`; both are importable from here too.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull, Voronoi
+
+from granjax.packing.core import CoreRegion, core_region, free_surface_height
+from granjax.packing.inputs import _as_bool, _as_box
+from granjax.packing.voronoi import PackingFraction, packing_fraction
 
 __all__ = [
     "CoreRegion",
@@ -39,28 +47,7 @@ __all__ = [
 ]
 
 
-# --------------------------------------------------------------------------- helpers
-
-
-def _as_box(box, d: int) -> np.ndarray | None:
-    """Validate a domain box [[lo_1..lo_d], [hi_1..hi_d]] → float array [2, d] (or None)."""
-    if box is None:
-        return None
-    b = np.asarray(box, dtype=np.float64)
-    if b.shape != (2, d):
-        raise ValueError(f"box must have shape [2, {d}] (lower and upper corner), got {b.shape}")
-    if not np.all(b[1] > b[0]):
-        raise ValueError(f"box upper corner must exceed the lower corner on every axis, got {b.tolist()}")
-    return b
-
-
-def _as_bool(mask, n: int, name: str) -> np.ndarray:
-    if mask is None:
-        return np.ones(n, dtype=bool)
-    m = np.asarray(mask)
-    if m.shape != (n,):
-        raise ValueError(f"{name} must have shape [{n}], got {m.shape}")
-    return m.astype(bool)
+# --------------------------------------------------------------------------- world frame
 
 
 def world_nodes(nodes_body, node_mask, template, x, orientation):
@@ -154,134 +141,6 @@ def rve(centroids, active=None, *, diameter: float = 50.0, center=None, box=None
     return sel
 
 
-# --------------------------------------------------------------------------- core region
-
-
-def _mean_diameter(radius, volume, act, d):
-    if volume is not None:
-        vol = np.broadcast_to(np.asarray(volume, dtype=np.float64), act.shape)[act]
-        if not np.all(vol > 0):
-            raise ValueError("volume must be > 0 for every active grain")
-        r_eq = (3 * vol / (4 * np.pi)) ** (1 / 3) if d == 3 else np.sqrt(vol / np.pi)
-        return float(2 * r_eq.mean())
-    return float(2 * np.broadcast_to(np.asarray(radius, dtype=np.float64), act.shape)[act].mean())
-
-
-def free_surface_height(centroids, radius, box, active=None, *, column: float | None = None) -> float:
-    """Height of the lowest point of a packing's free surface (along the last axis, up), m.
-
-    The box's horizontal extent (every axis but the last) is cut into square columns of
-    side ≈ ``column`` (default: twice the mean bounding diameter); a column's surface is the
-    highest grain top (centroid height + bounding radius) of the active grains whose
-    centroid lies in it, and the free surface height is the lowest column surface (an empty
-    column gives the floor). Conservative: the packing reaches at least this high in every
-    column.
-
-    Args:
-      centroids: [N, d]; radius: [N] (or scalar) bounding radii; box: [2, d] walls, m.
-      active: [N] bool (default all); column: column side, m.
-    """
-    c = np.asarray(centroids, dtype=np.float64)
-    n, d = c.shape
-    act = _as_bool(active, n, "active")
-    b = _as_box(box, d)
-    if b is None:
-        raise ValueError("free_surface_height needs the box walls")
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
-    if not act.any():
-        return float(b[0, -1])
-    col = 4.0 * float(r[act].mean()) if column is None else float(column)
-    if not col > 0:
-        raise ValueError(f"column must be > 0, got {column}")
-    width = b[1, :-1] - b[0, :-1]
-    k = np.maximum(1, np.floor(width / col).astype(np.int64))  # columns per horizontal axis
-    cell = np.clip(((c[act, :-1] - b[0, :-1]) / width * k).astype(np.int64), 0, k - 1)
-    flat = np.ravel_multi_index(tuple(cell.T), tuple(k))
-    top = np.full(int(np.prod(k)), b[0, -1])
-    np.maximum.at(top, flat, c[act, -1] + r[act])
-    return float(top.min())
-
-
-@dataclass(frozen=True)
-class CoreRegion:
-    """Result of `core_region`: the grains far enough from the walls and the free surface."""
-
-    selection: np.ndarray = field(repr=False)
-    """[N] bool, active grains whose bounding sphere lies ≥ ``margin`` from every wall and
-    below the free surface by ≥ ``margin``."""
-    lower: np.ndarray
-    """[d] lower corner of the box their bounding spheres lie in, m (walls + margin)."""
-    upper: np.ndarray
-    """[d] upper corner: side walls − margin, and free surface − margin on the last axis, m."""
-    surface: float
-    """free-surface height (`free_surface_height`), m."""
-    margin: float
-    """clearance from walls and free surface, m."""
-    diameter: float
-    """mean grain diameter d̄ (volume-equivalent if volumes were given), m."""
-
-    @property
-    def n(self) -> int:
-        return int(self.selection.sum())
-
-    def describe(self) -> str:
-        """One line: the region, the margin and the grain count (for warnings and logs)."""
-        lo = ", ".join(f"{v:.3g}" for v in self.lower)
-        hi = ", ".join(f"{v:.3g}" for v in self.upper)
-        return (f"core region [{lo}] – [{hi}] m (margin {self.margin:.3g} m = "
-                f"{self.margin / self.diameter:.2g} d̄, d̄ = {self.diameter:.3g} m; free surface at "
-                f"{self.surface:.3g} m): {self.n} grains")
-
-
-def core_region(centroids, box, *, radius, active=None, volume=None, margin: float | None = None,
-                column: float | None = None) -> CoreRegion:
-    """The bulk of a packing in a box: grains at least ``margin`` from every wall and the free surface.
-
-    A grain is in the core when its bounding sphere (centroid ± bounding radius) keeps a gap
-    ≥ ``margin`` to the floor and the side walls and lies ≥ ``margin`` below the free surface
-    (`free_surface_height`, the lowest top of the packing's columns; last axis up). The
-    default margin is one mean grain diameter d̄: at least one layer of grains separates a
-    core grain from a wall or from the open space above, so its set-Voronoi cell is closed
-    by neighbours on all sides, and the first layer along the wall (ordered by it, and
-    whose cells reach the wall) is left out. Give `packing_fraction` this selection for φ
-    and `coordination_number` for Z of the bulk. With the default margin a grain fits in
-    the core only if the box is wider than 3 d̄ (two margins and the grain) and the packing
-    taller than 3 d̄; a useful count (tens of grains) needs ≳ 6 d̄ both ways.
-
-    Args:
-      centroids: [N, d] grain centroids, m; box: [2, d] walls (lower, upper corner), m.
-      radius: [N] (or scalar) bounding radius per grain, m.
-      active: [N] bool, grains present (default all).
-      volume: [N] grain areas (2D) / volumes (3D): d̄ is then the mean volume-equivalent
-        diameter (else twice the mean bounding radius).
-      margin: clearance, m (default d̄; ≥ 0).
-      column: column side of the free-surface estimate, m (default 4 × mean bounding radius).
-    """
-    c = np.asarray(centroids, dtype=np.float64)
-    if c.ndim != 2 or c.shape[1] not in (2, 3):
-        raise ValueError(f"centroids must be [N, 2] or [N, 3], got {c.shape}")
-    n, d = c.shape
-    act = _as_bool(active, n, "active")
-    b = _as_box(box, d)
-    if b is None:
-        raise ValueError("core_region needs the box walls")
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
-    if not np.all(np.isfinite(r)) or np.any(r < 0):
-        raise ValueError("radius must be finite and >= 0")
-    if not act.any():
-        raise ValueError("core_region: no active grain")
-    dia = _mean_diameter(r, volume, act, d)
-    m = dia if margin is None else float(margin)
-    if not (np.isfinite(m) and m >= 0):
-        raise ValueError(f"margin must be a finite length >= 0, got {margin}")
-    surface = free_surface_height(c, r, b, act, column=column)
-    lower = b[0] + m
-    upper = b[1] - m
-    upper[-1] = min(b[1, -1], surface) - m
-    sel = act & np.all(c - r[:, None] >= lower, axis=1) & np.all(c + r[:, None] <= upper, axis=1)
-    return CoreRegion(selection=sel, lower=lower, upper=upper, surface=surface, margin=m, diameter=dia)
-
-
 # --------------------------------------------------------------------------- why grains are left out
 
 
@@ -346,254 +205,6 @@ def exclusions(candidates, fraction: "PackingFraction | None" = None, *, near_wa
         causes[key] = np.flatnonzero(hit)
         left &= ~hit
     return Exclusions(candidates=np.flatnonzero(cand), causes=causes)
-
-
-# --------------------------------------------------------------------------- packing fraction
-
-
-@dataclass(frozen=True)
-class PackingFraction:
-    """Result of `packing_fraction` (set-Voronoi φ over an RVE)."""
-
-    phi: float
-    """Σ grain areas / Σ cell areas over the counted grains (NaN if none counted)."""
-    n_counted: int
-    """Selected grains whose cell is bounded and inside the box."""
-    n_excluded: int
-    """Selected grains left out because their cell is unbounded or reaches a wall / the outside."""
-    grain_area: float
-    """Σ grain area (2D) / volume (3D) of the counted grains."""
-    cell_area: float
-    """Σ set-Voronoi cell area / volume of the counted grains."""
-    cell: np.ndarray = field(repr=False)
-    """[N] cell area / volume per grain (NaN where not computed or excluded)."""
-    excluded: np.ndarray = field(repr=False)
-    """[N] bool, selected grains that were excluded."""
-    unbounded: np.ndarray | None = field(default=None, repr=False)
-    """[N] bool, selected grains with a point whose Voronoi region is unbounded."""
-    reaches_box: np.ndarray | None = field(default=None, repr=False)
-    """[N] bool, selected grains whose cell has a vertex outside ``box`` (reaches a wall)."""
-    reaches_hull: np.ndarray | None = field(default=None, repr=False)
-    """[N] bool, selected grains whose cell leaves the convex hull of the centroids (the open
-    space above a free surface or around the packing)."""
-    reaches_far: np.ndarray | None = field(default=None, repr=False)
-    """[N] bool, selected grains whose cell has a vertex farther than ``max_reach``."""
-
-
-def _polygon_areas(vertices: np.ndarray, idx: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Areas of convex 2D polygons from padded vertex indices (shoelace after an angle sort)."""
-    if len(idx) == 0:
-        return np.zeros(0)
-    p = vertices[idx]
-    centre = (p * valid[..., None]).sum(1) / valid.sum(1, keepdims=True)
-    ang = np.arctan2(p[..., 1] - centre[:, None, 1], p[..., 0] - centre[:, None, 0])
-    ang = np.where(valid, ang, np.inf)
-    order = np.argsort(ang, axis=1)
-    p = np.take_along_axis(p - centre[:, None, :], order[..., None], axis=1)
-    valid = np.take_along_axis(valid, order, axis=1)
-    # padded slots repeat the first vertex so they add zero to the shoelace sum
-    p = np.where(valid[..., None], p, p[:, :1, :])
-    q = np.roll(p, -1, axis=1)
-    return 0.5 * np.abs((p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]).sum(1))
-
-
-def packing_fraction(nodes, node_mask, grain_areas, selection=None, *, centroids=None, box=None,
-                     outside: str | None = "hull", tolerance: float = 1e-9,
-                     max_reach: float | None = None) -> PackingFraction:
-    """Packing fraction φ of an RVE by set-Voronoi tessellation of the grains' surface nodes.
-
-    All nodes (and centroids) of all grains are tessellated together; a grain's
-    cell is the union of the Voronoi cells of its own points, so the cells tile
-    the plane without overlap. φ = Σ_i a_i / Σ_i |cell_i| over the selected grains
-    whose cell is bounded. A selected grain is *excluded* (and counted in
-    ``n_excluded``) when any of its points has an unbounded Voronoi region, when a
-    cell vertex lies outside ``box`` (the cell reaches a wall), when a cell vertex
-    lies outside the convex hull of all centroids (``outside="hull"``: the cell
-    reaches into the open space around the packing, e.g. a grain in a dip of the
-    free surface), or when a cell vertex is farther than ``max_reach`` from the
-    grain's centroid. Cells are never clipped.
-
-    Only the points near the selection are tessellated, in a ball grown until
-    every selected region is provably the same as in the diagram of all points
-    (see `_verified_voronoi`); a small RVE in a large packing is then cheap.
-
-    Args:
-      nodes: [N, M, d] surface nodes in the world frame, m (d = 2 or 3).
-      node_mask: [N, M] bool, real nodes (None: all real).
-      grain_areas: [N] known grain area (2D, m²) or volume (3D, m³).
-      selection: [N] bool, the grains of the RVE (e.g. from `rve`); default all.
-        Unselected grains still take part in the tessellation.
-      centroids: [N, d] centroids added as tessellation points (default: mean of
-        each grain's nodes). They change nothing for a star-shaped grain with
-        dense nodes but keep Qhull away from the all-cocircular degeneracy.
-      box: [2, d] domain walls (lower and upper corner), m, or None.
-      outside: "hull" (default) or None: whether cells with a vertex outside the
-        convex hull of the centroids are excluded.
-      tolerance: a vertex counts as outside the box / hull if beyond it by more than this, m.
-      max_reach: optional distance bound for cell vertices from the centroid, m.
-
-    Returns:
-      `PackingFraction` (φ, counts, per-grain cells, the excluded mask).
-
-    Thesis §5.2 ("performing a Voronoi tessellation on the points on the
-    particles' surface in order to calculate the area of the domain, then using
-    the known area of the grains to calculate φ for a given RVE"); capabilities P2.
-    Points shared exactly by two grains (one Voronoi region) give half its area to each.
-    """
-    pts = np.asarray(nodes, dtype=np.float64)
-    if pts.ndim != 3 or pts.shape[-1] not in (2, 3):
-        raise ValueError(f"nodes must be [N, M, 2] or [N, M, 3], got {pts.shape}")
-    n, m, d = pts.shape
-    mask = np.ones((n, m), bool) if node_mask is None else np.asarray(node_mask, dtype=bool)
-    if mask.shape != (n, m):
-        raise ValueError(f"node_mask must have shape [{n}, {m}], got {mask.shape}")
-    areas = np.asarray(grain_areas, dtype=np.float64)
-    if areas.shape != (n,) or not np.all(areas > 0):
-        raise ValueError(f"grain_areas must be [N={n}] positive values, got shape {areas.shape}")
-    sel = _as_bool(selection, n, "selection")
-    if np.any(sel & ~mask.any(axis=1)):
-        raise ValueError("a selected grain has no real nodes (node_mask all False)")
-    if not np.all(np.isfinite(pts[mask])):
-        raise ValueError("nodes contain NaN or Inf")
-    b = _as_box(box, d)
-    if centroids is None:
-        cnt = np.maximum(mask.sum(1, keepdims=True), 1)
-        cen = (pts * mask[..., None]).sum(1) / cnt
-    else:
-        cen = np.asarray(centroids, dtype=np.float64)
-        if cen.shape != (n, d):
-            raise ValueError(f"centroids must have shape [{n}, {d}], got {cen.shape}")
-    has_nodes = mask.any(axis=1)
-    owner = np.concatenate([np.nonzero(mask)[0], np.nonzero(has_nodes)[0]])
-    points = np.concatenate([pts[mask], cen[has_nodes]])
-    if len(points) < d + 2:
-        raise ValueError(f"need at least {d + 2} points for a {d}-D Voronoi tessellation, got {len(points)}")
-    if outside not in ("hull", None):
-        raise ValueError(f"outside must be 'hull' or None, got {outside!r}")
-    if max_reach is not None and not max_reach > 0:
-        raise ValueError(f"max_reach must be > 0, got {max_reach}")
-    hull_eq = None
-    if outside == "hull":
-        try:
-            hull_eq = ConvexHull(cen[has_nodes]).equations
-        except Exception as err:  # Qhull: fewer than d+1 centroids or all in a plane / line
-            raise ValueError("outside='hull' needs centroids spanning a full-dimensional convex hull; "
-                             "pass outside=None for a degenerate arrangement") from err
-
-    sel_pt = sel[owner]
-    cell = np.full(n, np.nan)
-    excluded = np.zeros(n, dtype=bool)
-    if not sel_pt.any():
-        return PackingFraction(phi=float("nan"), n_counted=0, n_excluded=0, grain_area=0.0, cell_area=0.0,
-                               cell=cell, excluded=excluded, unbounded=excluded.copy(),
-                               reaches_box=excluded.copy(), reaches_hull=excluded.copy(),
-                               reaches_far=excluded.copy())
-    vor, idx = _verified_voronoi(points, owner, sel_pt, cen)
-    sub_owner = owner[idx]
-    point_region = np.asarray(vor.point_region)
-    vert = np.asarray(vor.vertices)
-
-    # (region, grain) pairs of the selected grains, once each; a region shared by
-    # points of several grains (coincident nodes) is split evenly between them
-    n_reg = len(vor.regions)
-    key = np.unique(point_region[sel_pt[idx]].astype(np.int64) * n + sub_owner[sel_pt[idx]])
-    reg, grain = key // n, key % n
-    multi = np.bincount(point_region, minlength=n_reg) > 1
-    share = np.ones(n_reg)
-    if multi.any():
-        k2 = np.unique(point_region[multi[point_region]].astype(np.int64) * n + sub_owner[multi[point_region]])
-        share += np.maximum(np.bincount(k2 // n, minlength=n_reg) - 1, 0)
-
-    ridx, valid = _padded([vor.regions[r] for r in reg])
-    bad = ~valid.any(1) | ((ridx < 0) & valid).any(1)
-    vidx = np.where(valid, np.maximum(ridx, 0), 0)  # [regions, K] vertex indices
-    # the box and hull tests per distinct vertex, in blocks (a [regions, K, facets] array
-    # of a 3D packing would take gigabytes), then gathered back onto the regions
-    used, inv = np.unique(vidx, return_inverse=True)
-    inv = inv.reshape(vidx.shape)
-    v_box = np.zeros(len(used), dtype=bool)
-    v_hull = np.zeros(len(used), dtype=bool)
-    for s0 in range(0, len(used), 16384):
-        u = vert[used[s0:s0 + 16384]]
-        if b is not None:
-            v_box[s0:s0 + 16384] = (np.any(u < b[0] - tolerance, axis=-1)
-                                    | np.any(u > b[1] + tolerance, axis=-1))
-        if hull_eq is not None:
-            v_hull[s0:s0 + 16384] = np.any(u @ hull_eq[:, :d].T + hull_eq[:, d] > tolerance, axis=-1)
-    outside_box = v_box[inv]  # [regions, K]
-    outside_hull = v_hull[inv]
-    too_far = np.zeros(valid.shape, dtype=bool)
-    if max_reach is not None:
-        too_far = np.linalg.norm(vert[vidx] - cen[grain][:, None, :], axis=-1) > max_reach
-
-    def per_grain(region_flag):  # [regions] → [N]: any region of the grain
-        out = np.zeros(n, dtype=bool)
-        np.logical_or.at(out, grain, region_flag)
-        return out
-
-    unbounded = per_grain(bad)
-    reasons = {name: per_grain((flag & valid).any(1) & ~bad)
-               for name, flag in (("box", outside_box), ("hull", outside_hull), ("far", too_far))}
-    excluded = unbounded | reasons["box"] | reasons["hull"] | reasons["far"]
-    keep = ~excluded[grain]
-    if d == 2:
-        size = _polygon_areas(vert, ridx[keep], valid[keep])
-    else:
-        size = np.array([ConvexHull(vert[r[m]]).volume for r, m in zip(ridx[keep], valid[keep])])
-    counted = sel & ~excluded
-    cell[counted] = 0.0
-    np.add.at(cell, grain[keep], size / share[reg[keep]])
-    grain_area = float(areas[counted].sum())
-    cell_area = float(cell[counted].sum())
-    phi = grain_area / cell_area if counted.any() else float("nan")
-    return PackingFraction(phi=phi, n_counted=int(counted.sum()), n_excluded=int(excluded.sum()),
-                           grain_area=grain_area, cell_area=cell_area, cell=cell, excluded=excluded,
-                           unbounded=unbounded, reaches_box=reasons["box"],
-                           reaches_hull=reasons["hull"], reaches_far=reasons["far"])
-
-
-def _padded(regions: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
-    """Ragged vertex index lists → (indices [R, K] padded with 0, valid [R, K])."""
-    k = max((len(r) for r in regions), default=0)
-    lens = np.fromiter((len(r) for r in regions), dtype=np.int64, count=len(regions))
-    valid = np.arange(k)[None, :] < lens[:, None]
-    idx = np.zeros((len(regions), k), dtype=np.int64)
-    if regions:
-        idx[valid] = np.fromiter((i for r in regions for i in r), dtype=np.int64, count=int(lens.sum()))
-    return idx, valid
-
-
-def _verified_voronoi(points, owner, sel_pt, cen):
-    """Voronoi diagram of the points near the selection, enlarged until provably exact.
-
-    Only points within R of the selection's centre are tessellated. A region of
-    the smaller diagram equals the full one if no left-out point is closer to
-    any of its vertices than the region's own point (a half-plane cut of a convex
-    region always contains one of its vertices); that holds when every vertex v
-    satisfies |v − centre| + |v − p| < R. Otherwise R grows (×2 margin) up to
-    the full point set. Returns (diagram, indices of the points used).
-    """
-    centre = points[sel_pt].mean(axis=0)
-    dist = np.linalg.norm(points - centre, axis=1)
-    r_sel = dist[sel_pt].max()
-    extent = max(float(np.linalg.norm(points - cen[owner], axis=1).max()), 1e-300)
-    margin = 4 * extent
-    while True:
-        use = dist <= r_sel + margin
-        if use.mean() > 0.5:  # most points: tessellating them all costs about as much
-            use[:] = True
-        idx = np.nonzero(use)[0]
-        vor = Voronoi(points[idx])
-        if use.all():
-            return vor, idx
-        loc = np.nonzero(sel_pt[idx])[0]
-        ridx, valid = _padded([vor.regions[r] for r in np.asarray(vor.point_region)[loc]])
-        if valid.any(1).all() and not ((ridx < 0) & valid).any():
-            v = np.asarray(vor.vertices)[ridx]
-            reach = np.linalg.norm(v - centre, axis=-1) + np.linalg.norm(v - points[idx][loc][:, None], axis=-1)
-            if np.all(np.where(valid, reach, 0.0) < r_sel + margin):
-                return vor, idx
-        margin *= 2
 
 
 # --------------------------------------------------------------------------- coordination number
