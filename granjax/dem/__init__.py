@@ -10,7 +10,8 @@ boundaries with `make_params(..., period=..., origin=...)` (minimum image;
 `granjax.dem.periodic`).
 
 Modules, one concept each: `state` (State, Params), `contacts` (the contact list and its
-buffers), `broad` (jax-md candidates → pair list), `sizing` (buffer-size rules), `culling`
+buffers), `broad` (jax-md candidates → pair list), `pairlist` (pruning and the in-chunk
+rebuild, pure functions), `sizing` (buffer-size rules), `culling`
 (node and wall lists), `lookup` (level-set lookups), `narrow` (narrow and wall phases),
 `laws` (contact laws, restitution → damping), `integrate` (rotations, Verlet), `step` (one
 time step, forces), `run` (the driver), `guards` (the run's checks: inputs, overlaps,

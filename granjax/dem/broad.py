@@ -3,13 +3,15 @@ sorted, fixed-capacity `Contacts` list (capabilities D1).
 
 jax-md's ``partition.neighbor_list`` (OrderedSparse, cell list, free space or the minimum
 image on periodic axes) over the grain centroids with cutoff 2·max culling radius + skin
-gives candidate pairs i < j; `prune_pairs` keeps those whose bounding spheres are closer
-than r_i + r_j + skin and sorts them by key i·N + j. A list built from positions x_ref stays
-valid while no grain moved more than skin/2 (the step sets ``stale``).
+gives candidate pairs i < j; `prune_pairs` (`granjax.dem.pairlist`) keeps those whose
+bounding spheres are closer than r_i + r_j + skin and sorts them by key i·N + j. A list
+built from positions x_ref stays valid while no grain moved more than skin/2 (the step
+sets ``stale``).
 
 `BroadPhase` is the host-side owner of the jax-md list and of the buffer sizes
-(`Capacities`, sized by the rules of `granjax.dem.sizing`); `device_rebuild` is its rebuild
-as a pure function for the run's compiled chunk. Overflow is never silent: the needs are
+(`Capacities`, sized by the rules of `granjax.dem.sizing`); `device_rebuild`
+(`granjax.dem.pairlist`, re-exported here with `prune_pairs`) is its rebuild as a pure
+function for the run's compiled chunk. Overflow is never silent: the needs are
 recorded in `Contacts.needs`, and the host reallocates (`BroadPhase.grow`, `build`).
 """
 
@@ -31,6 +33,7 @@ from granjax.dem.contacts import Capacities, Contacts, Needs, carry_history
 from granjax.dem.culling import (SOFT_MARGIN, count_culled, count_wall_candidates, cut,
                                  fresh_node_list, fresh_wall_list, unbuilt)
 from granjax.dem.lookup import lookup_lipschitz
+from granjax.dem.pairlist import device_rebuild, prune_pairs  # noqa: F401 (re-exported)
 from granjax.shape.templates import NODE_BLOCK
 
 log = logging.getLogger("granjax.dem")
@@ -39,30 +42,6 @@ NODE_SKIN_FRACTION = 0.25  # node-list margin / pair skin (see BroadPhase)
 #: jax-md's capacity multiplier for the cell and neighbour lists (`neighbor_fns`,
 #: `BroadPhase.sized_list`).
 CELL_MULTIPLIER = 1.5
-
-
-def prune_pairs(x, active, radius, cand, skin, capacity: int, period=None):
-    """Candidate (i, j) [2, C] from jax-md → sorted pair list [capacity, 2] and the count needed.
-
-    With periodic axes the bounding-sphere test uses the minimum-image distance.
-    """
-    n = x.shape[0]
-    i, j = cand[0], cand[1]
-    ok = (i < n) & (j < n)
-    ic, jc = jnp.minimum(i, n - 1), jnp.minimum(j, n - 1)
-    lo, hi = jnp.minimum(ic, jc), jnp.maximum(ic, jc)
-    dx = periodic_mod.min_image(x[hi] - x[lo], period)
-    reach = radius[lo] + radius[hi] + skin
-    ok = ok & (lo != hi) & active[lo] & active[hi] & (jnp.sum(dx * dx, -1) < reach * reach)
-    big = jnp.asarray(n, jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
-    key = jnp.where(ok, lo.astype(big.dtype) * big + hi, big * big)
-    key = jnp.sort(key)
-    needed = jnp.sum(ok).astype(jnp.int32)
-    key = key[:capacity] if key.shape[0] >= capacity else jnp.concatenate(
-        [key, jnp.full((capacity - key.shape[0],), big * big, key.dtype)])
-    valid = key < big * big
-    pairs = jnp.stack([jnp.where(valid, key // big, n), jnp.where(valid, key % big, n)], 1)
-    return pairs.astype(jnp.int32), needed
 
 
 @functools.lru_cache(maxsize=64)
@@ -471,35 +450,3 @@ class BroadPhase:
         if new:
             self._set(**new)
         return bool(new)
-
-
-def device_rebuild(state, contacts: Contacts, nbrs, lo, hi, radius, period=None):
-    """The contact-list rebuild of `BroadPhase.build` inside a compiled chunk (pure, jittable).
-
-    Returns (contacts, nbrs, ok). On ``ok`` the list is rebuilt at ``state.x``
-    with the tangential history carried over by (i, j) key; otherwise (the
-    jax-md buffer or the pair capacity would overflow, or an active grain left
-    the cell box) both are returned unchanged and the host must rebuild.
-    The other needs keep their maxima since the last host build (a conservative
-    overflow check). ``period`` (static, = ``params.period``): along periodic axes
-    the positions are wrapped into the cell box for jax-md, so a grain never leaves it there.
-    """
-    x = state.x
-    n = x.shape[0]
-    box_ok = (x >= lo) & (x < hi)
-    if period is not None:
-        box_ok = box_ok | jnp.asarray(periodic_mod.periodic_axes(period))
-    inside = jnp.all(jnp.where(state.active[:, None], box_ok, True))
-    nb = nbrs.update(periodic_mod.to_cell(x, lo, period))
-    cap = contacts.capacity
-    pairs, needed = prune_pairs(x, state.active, radius, nb.idx, contacts.skin, capacity=cap,
-                                period=period)
-    ok = inside & (jnp.asarray(nb.did_buffer_overflow) == 0) & (needed <= cap)
-    ft = carry_history(pairs, contacts.pairs, contacts.ft, n)
-    new = contacts.replace(pairs=pairs, ft=ft, x_ref=x,
-                           needs=contacts.needs.replace(pairs=needed.astype(jnp.int32)),
-                           stale=jnp.zeros((), bool))
-    if contacts.nodes is not None:  # the node list indexes the old pairs: the next step rebuilds it
-        new = new.replace(nodes=contacts.nodes.replace(valid=jnp.zeros((), bool)))
-    pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(ok, u, v), a, b)
-    return pick(new, contacts), pick(nb, nbrs), ok

@@ -46,11 +46,12 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from granjax.dem.broad import BroadPhase, device_rebuild
+from granjax.dem.broad import BroadPhase
 from granjax.dem.contacts import Capacities, Contacts
 from granjax.dem.guards import (BufferBound, Checks, Guard, Runaway, RunawayError,
                                 _runaway_message, _watch, check_contacts, check_inputs,
                                 check_overlaps, first_bad_grain)
+from granjax.dem.pairlist import device_rebuild
 from granjax.dem.state import Params, State, kinetic_energy
 from granjax.dem.step import (ContactForces, contact_forces, energy, evaluate_forces,
                               refresh_forces, step, step_with_forces, unbalanced_ratio)
@@ -156,7 +157,7 @@ class ChunkResult(NamedTuple):
 def chunk_steps(state, contacts, templates, params, limit, rebuild=None, guard=None, *,
                 n: int) -> ChunkResult:
     """Up to ``limit`` of ``n`` scanned steps; with ``rebuild`` = (nbrs, lo, hi) a stale list is
-    rebuilt in place (`granjax.dem.broad.device_rebuild`), otherwise stepping stops when it
+    rebuilt in place (`granjax.dem.pairlist.device_rebuild`), otherwise stepping stops when it
     goes stale. With a `Guard` the runaway checks run after every step and stepping stops
     after the first step that fails one (`ChunkResult.runaway`); they change no number."""
     TRACE_COUNT["chunk"] += 1
