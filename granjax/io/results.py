@@ -224,9 +224,10 @@ class RunFolder:
         return atomic_write(self.path / f"{name}.npz", lambda f: np.savez(f, **data))
 
     def savefig(self, fig: Any, name: str, *, dpi: int = 150) -> Path:
-        """Save a matplotlib figure as ``plots/<name>.png``."""
+        """Save a matplotlib figure as ``plots/<name>.png``, cropped to its drawn content
+        (``bbox_inches="tight"``: no empty margins, nothing cut off at the edges)."""
         buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=dpi)
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
         return atomic_write(self.plots_dir / f"{name}.png", buf.getvalue())
 
     # checkpoints --------------------------------------------------------
