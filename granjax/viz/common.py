@@ -74,10 +74,11 @@ def _fmt(value, spec: str) -> str:
 
 
 def measure_title(title: str | None = None, *, phi=None, z=None, n_grains: int | None = None,
-                  at_rest: bool | None = None) -> tuple[str, bool]:
+                  at_rest: bool | None = None, note: str | None = None) -> tuple[str, bool]:
     """(title text, warn): the caller's title, then "φ = …, Z = …" on a line of its own.
 
-    ``at_rest=False`` adds a line saying the measures are of a packing not at rest
+    ``note``: a line after the measures (e.g. the core region's φ and Z beside the RVE's).
+    ``at_rest=False`` adds a last line saying the measures are of a packing not at rest
     (``warn`` True: draw it in a warning colour). A NaN φ or Z reads "n/a".
     """
     lines = [title] if title else []
@@ -90,6 +91,8 @@ def measure_title(title: str | None = None, *, phi=None, z=None, n_grains: int |
         stats.append(f"{int(n_grains)} grains")
     if stats:
         lines.append(", ".join(stats))
+    if note:
+        lines.append(note)
     warn = at_rest is False
     if warn:
         lines.append("NOT AT REST: measured on moving grains")

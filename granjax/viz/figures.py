@@ -108,11 +108,13 @@ def plot_phi_z_maps(target, axes, phi, z, *, crop: bool = True):
 
     Columns: the convexities that hold packed points (all of them when none does); one
     colour range per row, shared by its panels, so the columns compare. ``crop``: each
-    panel shows the (R, A) range of the packed points only.
+    panel shows the (R, A) range of the packed points only. A packed point is one with a
+    finite φ or Z (a point packed without a measurable φ keeps its Z, its φ cell blank).
     """
     Rs, Cs, As = (np.asarray(a, float) for a in axes)
     phi, z = np.asarray(phi, float), np.asarray(z, float)
-    cols = [j for j in range(len(Cs)) if np.isfinite(phi[:, j, :]).any()] or list(range(len(Cs)))
+    packed = np.where(np.isfinite(phi) | np.isfinite(z), 0.0, np.nan)
+    cols = [j for j in range(len(Cs)) if np.isfinite(packed[:, j, :]).any()] or list(range(len(Cs)))
     fig = figure((4.4 * len(cols) + 0.6, 7.0))
     step = (np.min(np.diff(Rs)) if len(Rs) > 1 else 0.1, np.min(np.diff(As)) if len(As) > 1 else 0.1)
     for row, (vals, label) in enumerate(((phi, "packing fraction φ (–)"), (z, "coordination number Z (–)"))):
@@ -123,7 +125,7 @@ def plot_phi_z_maps(target, axes, phi, z, *, crop: bool = True):
             plot_map(ax, vals[:, j, :].T, x=Rs, y=As, label=label, xlabel=AXIS_LABELS["R"],
                      ylabel=AXIS_LABELS["A"] if c == 0 else "", annotate=True,
                      title=f"convexity C = {Cs[j]:.2f}", vmin=lo, vmax=hi)
-            ext = _finite_extent(phi[:, j, :]) if crop else None
+            ext = _finite_extent(packed[:, j, :]) if crop else None
             if ext is not None:
                 (i0, i1), (k0, k1) = ext
                 ax.set_xlim(Rs[i0] - step[0] / 2, Rs[i1] + step[0] / 2)
@@ -132,31 +134,49 @@ def plot_phi_z_maps(target, axes, phi, z, *, crop: bool = True):
     return _save(fig, target)
 
 
+def _floats(values) -> np.ndarray:
+    """Floats, None (a NaN read back from results.json) as NaN."""
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
 def plot_phi_z_vs_aspect_ratio(target, table, *, reference_phi: float | None = 0.88,
                                reference_label: str = "thesis: ≈ 0.88 for A ≥ 0.5", n_grains: int | None = None):
     """φ and Z of frictionless ellipses against aspect ratio A (fig 5.8), mean ± sample std over seeds.
 
-    ``table``: rows with A, phi_mean, phi_std, Z_mean, Z_std (the ``ellipse_validation`` job's).
+    ``table``: rows with A, phi_mean, phi_std, Z_mean, Z_std (None reads NaN) and optionally n_seeds and
+    all_at_rest (the ``ellipse_validation`` job's); the legend names the number of seeds when
+    the rows give it, and rows with ``all_at_rest`` false are named in red under the title
+    (their measures are of moving grains). A panel whose values are all NaN says so.
     """
     A = np.array([t["A"] for t in table], float)
     fig = figure((7.2, 3.4))
+    pad = 0.05 * max(float(np.ptp(A)) if len(A) else 0.0, 0.2)
     n_seeds = max((t.get("n_seeds", 0) for t in table), default=0)
-    spread = "mean ± sample std over seeds" if n_seeds != 1 else "one seed"
+    spread = ("one seed" if n_seeds == 1 else f"mean ± sample std over {n_seeds} seeds" if n_seeds > 1
+              else "mean ± sample std over seeds")
     for k, (name, label) in enumerate((("phi", "packing fraction φ (–)"), ("Z", "coordination number Z (–)"))):
         ax = fig.add_subplot(1, 2, k + 1)
-        ax.errorbar(A, [t[f"{name}_mean"] for t in table], yerr=[t[f"{name}_std"] for t in table],
-                    marker="o", capsize=3, label=f"granjax ({spread})")
+        mean, std = (_floats(t.get(f"{name}_{q}") for t in table) for q in ("mean", "std"))
+        ax.errorbar(A, mean, yerr=std, marker="o", capsize=3, label=f"granjax ({spread})")
         if name == "phi" and reference_phi is not None:
             ax.axhline(reference_phi, color="grey", ls="--", lw=1, label=reference_label)
+        if len(A):  # the A range even where every value is NaN (nothing sets the limits then)
+            ax.set_xlim(A.max() + pad, A.min() - pad)  # A decreasing to the right, as fig 5.8
+        if not np.isfinite(mean).any():
+            ax.text(0.5, 0.25, f"no finite {label.split(' (')[0]}", transform=ax.transAxes, ha="center",
+                    va="center", color="0.4")
         ax.set_xlabel("aspect ratio A = b/a (–)")
         ax.set_ylabel(label)
-        ax.invert_xaxis()
         if k == 0:  # one legend under both panels: the Z panel's markers mean the same
             handles, labels = ax.get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize="small", frameon=False)
-    title = "frictionless ellipses (§5.5, fig 5.8)"
-    fig.suptitle(title + (f", {n_grains} grains per packing" if n_grains else ""), fontsize="medium")
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    title = "frictionless ellipses (§5.5, fig 5.8)" + (f", {n_grains} grains per packing" if n_grains else "")
+    moving = [t["A"] for t in table if t.get("all_at_rest") is False]
+    fig.suptitle(title, fontsize="medium")
+    if moving:
+        fig.text(0.5, 0.925, "NOT AT REST at A = " + ", ".join(f"{a:g}" for a in moving)
+                 + ": measured on moving grains", ha="center", va="top", color="tab:red", fontsize="small")
+    fig.tight_layout(rect=(0, 0.07, 1, 0.93 if moving else 1))
     return _save(fig, target)
 
 
@@ -210,23 +230,36 @@ def plot_reconstructions(target, originals, recons, *, iou: Sequence[float] | No
 
 
 def plot_quality_vs_d(target, rows):
-    """Held-out IoU and (R, C, A) error against latent size d (``vae_latent_dim`` rows)."""
+    """Held-out IoU and (R, C, A) error against latent size d (``vae_latent_dim`` rows).
+
+    A None error (no reconstruction of that size had a measurable outline) is left out; a
+    panel with nothing to draw says so. Both panels span the same d range.
+    """
     d = [r["d"] for r in rows]
     fig = figure((7.4, 3.2))
     ax = fig.add_subplot(1, 2, 1)
-    ax.plot(d, [r["iou_mean"] for r in rows], "o-", label="mean")
-    ax.plot(d, [r["iou_p10"] for r in rows], "s--", label="10th percentile")
+    ax.plot(d, _floats(r["iou_mean"] for r in rows), "o-", label="mean")
+    ax.plot(d, _floats(r["iou_p10"] for r in rows), "s--", label="10th percentile")
     ax.set_ylabel("held-out IoU (–)")
     ax2 = fig.add_subplot(1, 2, 2)
+    drawn = False
     for n in "RCA":
         if f"rca_abs_error_{n}" in rows[0]:
-            ax2.plot(d, [r[f"rca_abs_error_{n}"] for r in rows], "o-", label=AXIS_LABELS[n].split(" (")[0])
+            err = _floats(r.get(f"rca_abs_error_{n}") for r in rows)
+            ax2.plot(d, err, "o-", label=AXIS_LABELS[n].split(" (")[0])
+            drawn |= bool(np.isfinite(err).any())
+    if not drawn:
+        ax2.text(0.5, 0.5, "no (R, C, A) error measured:\nno reconstruction had an outline", ha="center",
+                 va="center", transform=ax2.transAxes, color="0.4", fontsize="small")
     ax2.set_ylabel("mean |error| of the descriptor (–)")
+    lo, hi = min(d) / 2 ** 0.25, max(d) * 2 ** 0.25
     for a in (ax, ax2):
         a.set_xscale("log", base=2)
+        a.set_xlim(lo, hi)
         a.set_xticks(d, [str(v) for v in d])
         a.minorticks_off()
         a.set_xlabel("latent size d")
-        a.legend(fontsize="small", loc="best")
+        if a.get_legend_handles_labels()[0] and (a is ax or drawn):
+            a.legend(fontsize="small", loc="best")
     fig.tight_layout()
     return _save(fig, target)

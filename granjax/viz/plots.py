@@ -110,7 +110,7 @@ def _frame(ax, extent):
 def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, labels=None,
                  box=None, rve=None, edgecolor="k", linewidth=0.3, title: str | None = None,
                  figsize=None, phi: float | None = None, z: float | None = None,
-                 at_rest: bool | None = None):
+                 at_rest: bool | None = None, note: str | None = None):
     """Draw grains as filled outlines, coloured per shape / template.
 
     Args:
@@ -124,7 +124,8 @@ def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, 
       rve: (center [2], diameter) drawn as a dashed circle over the grains and labelled
         "RVE, D = … m" (§5.2, fig 5.9a).
       title: first line of the title; ``phi``, ``z`` (the packing's measures) make its
-        second, ``at_rest=False`` a red third saying the packing was not at rest.
+        second, ``note`` (e.g. another region's measures) a line after them,
+        ``at_rest=False`` a red last line saying the packing was not at rest.
       figsize: inches (default: from the aspect of the box, so the grains fill the canvas).
     """
     from matplotlib.collections import PolyCollection
@@ -152,7 +153,7 @@ def plot_packing(target, outlines, mask=None, *, color_index=None, colors=None, 
     if handles:
         _legend_outside(ax, handles)  # outside the axes: inside it would hide grains
     _frame(ax, extent)
-    set_title(ax, title, phi=phi, z=z, at_rest=at_rest)
+    set_title(ax, title, phi=phi, z=z, at_rest=at_rest, note=note)
     return finish(ax, path)
 
 
@@ -160,7 +161,7 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
                       min_fraction: float = 0.0, color="k", outlines=None, mask=None, box=None,
                       shift=None, title: str | None = None, figsize=None, phi: float | None = None,
                       z: float | None = None, at_rest: bool | None = None, scale: bool = True,
-                      force_unit: str = "N"):
+                      force_unit: str = "N", note: str | None = None):
     """Force chains: a line between the centroids of each contacting pair, width ∝ |F_n|.
 
     Args:
@@ -174,7 +175,7 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
         ends, x_i → x_j + s and x_i − s → x_j, instead of a line across the cell.
       scale: draw the force scale, lines of round forces (1, 2, 5 × 10^k N) at their
         widths, as a legend on the right, titled with the largest force.
-      title, phi, z, at_rest, figsize: as in `plot_packing`.
+      title, phi, z, at_rest, note, figsize: as in `plot_packing`.
 
     Figs 2.1 and 4.3 of the thesis show chains this way.
     """
@@ -218,7 +219,7 @@ def plot_force_chains(target, centroids, pairs, normal_force, *, pair_mask=None,
         _legend_outside(ax, handles,
                         title=f"normal force $|F_n|$\n(line width ∝ $|F_n|$)\nlargest {si_format(fmax, force_unit)}{hidden}")
     _frame(ax, extent)
-    set_title(ax, title, phi=phi, z=z, at_rest=at_rest)
+    set_title(ax, title, phi=phi, z=z, at_rest=at_rest, note=note)
     return finish(ax, path)
 
 
@@ -251,7 +252,7 @@ def plot_map(target, values, *, x=None, y=None, label: str = "φ", xlabel: str =
                     r, g, b, _ = mesh.cmap(mesh.norm(v[j, i]))
                     dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
                     ax.text(xs[i], ys[j], format(v[j, i], fmt), ha="center", va="center", fontsize="small",
-                            color="white" if dark else "black")
+                            color="white" if dark else "black", clip_on=True)  # none past the axes' limits
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:

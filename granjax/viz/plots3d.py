@@ -84,7 +84,7 @@ def _sphere_circles(centre, radius, n=120):
 def plot_packing_3d(target, nodes, mask=None, *, color_index=None, colors=None, labels=None, box=None,
                     rve=None, title: str | None = None, phi: float | None = None, z: float | None = None,
                     at_rest: bool | None = None, style: str = "hull", elev: float = 22.0,
-                    azim: float = -58.0, figsize=None):
+                    azim: float = -58.0, figsize=None, note: str | None = None):
     """A 3D packing: grains coloured per shape in a labelled 3D view.
 
     Args:
@@ -94,7 +94,7 @@ def plot_packing_3d(target, nodes, mask=None, *, color_index=None, colors=None, 
         `granjax.viz.plot_packing` (labels: a legend).
       box: [[x0, y0, z0], [x1, y1, z1]] walls, drawn as the box's edges.
       rve: (centre [3], diameter): the RVE sphere, three dashed great circles, in the legend.
-      title, phi, z, at_rest: as in `granjax.viz.plot_packing`.
+      title, phi, z, at_rest, note: as in `granjax.viz.plot_packing`.
       style: "hull" (shaded convex hull of each grain's nodes) or "nodes" (the nodes only).
       elev, azim: the view, degrees (z is up: gravity is along −z).
     """
@@ -150,6 +150,6 @@ def plot_packing_3d(target, nodes, mask=None, *, color_index=None, colors=None, 
     ax.set_zlabel("z (m), up")
     if handles:
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize="small")
-    set_title(ax, title, phi=phi, z=z, at_rest=at_rest)
+    set_title(ax, title, phi=phi, z=z, at_rest=at_rest, note=note)
     return finish(ax, path)
 
