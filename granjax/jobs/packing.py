@@ -13,8 +13,11 @@ Writes into the run folder: ``results.json`` (φ and Z per seed, their mean
 and standard deviation, steps, rest flag, timings), ``packing_seed<k>.npz``
 (final positions, orientations, velocities, template index, contact pairs,
 normal forces, RVE selection), ``templates.npz``, ``plots/packing_seed<k>.png``
-(grains coloured per shape, RVE circle), ``plots/force_chains_seed<k>.png``
-(line width ∝ normal force), ``vtk/`` (grains and contacts) and
+(grains coloured per shape, the RVE circle, φ and Z in the title; 3D packings: a
+shaded 3D view with the RVE sphere, the core region's φ and Z too),
+``plots/force_chains_seed<k>.png`` (2D: line width ∝ normal force, with a force
+scale), ``plots/rve_study.png`` (|Z̄_i − Z| against the RVE diameter per seed, the
+diameter used dashed; `granjax.viz`), ``vtk/`` (grains and contacts) and
 ``checkpoints/seed<k>.npz`` (each seed's last checkpoint, kept). Interrupted runs resume
 with ``granjax run --resume RUN_DIR``: finished seeds are kept, the running seed
 continues from its last checkpoint to the same result as an uninterrupted run (a
@@ -312,22 +315,13 @@ def packing_job(cfg: PackingConfig, run, progress) -> dict[str, Any]:
         run_s.append(pk.wall_time_s)
         study = _rve_study(pk)
         row["rve_study"] = {f.name: getattr(study, f.name) for f in dataclasses.fields(study)}
-        _write_outputs(run, cfg, pk, seed, names)
+        _write_outputs(run, cfg, pk, seed, names, m)
         per_seed[str(seed)] = row
         run.write_results({"per_seed": per_seed})
         fault_point("seed_done")
     rows = [per_seed[str(s)] for s in cfg.seeds]
     if cfg.plots:
-        from granjax.packing.measure import RVEStudy
-        from granjax.viz import plot_rve_study
-
-        def as_array(v):
-            return np.array([np.nan if x is None else x for x in v], dtype=float) if isinstance(v, list) else v
-
-        studies = [RVEStudy(**{k: as_array(v) for k, v in r["rve_study"].items()}) for r in rows]
-        run.plots_dir.mkdir(parents=True, exist_ok=True)
-        plot_rve_study(run.plots_dir / "rve_study.png", studies,
-                       title="RVE size study (§5.5): |Z̄_i − Z| vs D")
+        _plot_rve_study(run, cfg, rows)
     phis = np.array([np.nan if r["phi"] is None else r["phi"] for r in rows], dtype=float)
     zs = np.array([np.nan if r["Z"] is None else r["Z"] for r in rows], dtype=float)
     if compile_s:
@@ -381,12 +375,26 @@ def packing_summary(results, run) -> list[str]:
 
 def _rve_study(pk):
     """Z in circles of diameter 1, 2, … m about the mean centroid (§5.5, capabilities P3)."""
-    from granjax.packing import measure
+    from granjax.packing import rve_study
 
     x = np.asarray(pk.state.x)
-    return measure.rve_study(x, pk.touching_pairs(), active=np.asarray(pk.state.active), box=pk.box,
-                             radius=np.asarray(pk.templates.radius)[np.asarray(pk.state.template)],
-                             touching_wall=pk.touching_wall())
+    return rve_study(x, pk.touching_pairs(), active=np.asarray(pk.state.active), box=pk.box,
+                     radius=np.asarray(pk.templates.radius)[np.asarray(pk.state.template)],
+                     touching_wall=pk.touching_wall())
+
+
+def _plot_rve_study(run, cfg: PackingConfig, rows) -> None:
+    """``plots/rve_study.png``: |Z̄_i − Z| against D for every seed, the RVE used dashed (fig 5.9b)."""
+    from granjax.packing import RVEStudy
+    from granjax.viz import plot_rve_study
+
+    def as_array(v):
+        return np.array([np.nan if x is None else x for x in v], dtype=float) if isinstance(v, list) else v
+
+    studies = [RVEStudy(**{k: as_array(v) for k, v in r["rve_study"].items()}) for r in rows]
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_rve_study(run.plots_dir / "rve_study.png", studies, labels=[f"seed {r['seed']}" for r in rows],
+                   rve_diameter=cfg.measure.rve_diameter)
 
 
 def _view_box(pk, x) -> np.ndarray:
@@ -397,16 +405,50 @@ def _view_box(pk, x) -> np.ndarray:
     return box
 
 
-def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
-    from granjax.packing import measure
+def _plot_packing(run, cfg: PackingConfig, pk, seed: int, names, m, x, nodes, mask, pairs, normal, shift) -> None:
+    """``plots/packing_seed<k>.png`` and, in 2D, ``plots/force_chains_seed<k>.png``.
+
+    Titles: the seed and grain count, φ and Z of the RVE (``m``: `Packing.measure`), in 3D
+    the core region's beside them, and a red warning when the packing did not reach rest.
+    2D: `granjax.viz.plot_packing` (grains per shape, RVE circle) and `plot_force_chains`
+    (line width ∝ |F_n|, force scale); 3D: `granjax.viz.plot_packing_3d` (shaded grains,
+    RVE sphere); 3D contact forces are in ``vtk/contacts_seed<k>.vtp``.
+    """
+    from granjax.viz import plot_force_chains, plot_packing, plot_packing_3d
+
+    center = x[np.asarray(pk.state.active)].mean(axis=0)
+    view = _view_box(pk, x)
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    stopped = "" if pk.reached_rest else f", stopped at max_steps = {pk.steps:,}"
+    what = f"seed {seed}: {pk.n_grains} grains{stopped}"
+    measures = {"phi": m["phi"], "z": m["Z"], "at_rest": bool(pk.reached_rest)}
+    rve = (center, cfg.measure.rve_diameter)
+    if pk.state.dim == 3:
+        core = None
+        if m.get("n_core"):
+            core = (f"core region ({m['n_core']} grains): φ = {_fmt(m.get('phi_core'))}, "
+                    f"Z = {_fmt(m.get('Z_core'), 2)}")
+        plot_packing_3d(run.plots_dir / f"packing_seed{seed}.png", nodes, mask,
+                        color_index=np.asarray(pk.state.template), labels=names, box=view, rve=rve,
+                        title=f"{what}; φ and Z in the RVE sphere (dashed)", note=core,
+                        **measures)
+        return
+    plot_packing(run.plots_dir / f"packing_seed{seed}.png", nodes, mask, color_index=np.asarray(pk.state.template),
+                 labels=names, box=view, rve=rve, title=f"{what}; φ and Z in the RVE (dashed circle)", **measures)
+    plot_force_chains(run.plots_dir / f"force_chains_seed{seed}.png", x, pairs, normal, outlines=nodes, mask=mask,
+                      box=view, shift=shift, title=f"force chains, {what}; φ and Z in the RVE", **measures)
+
+
+def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names, m) -> None:
+    from granjax.packing import rve
 
     x = np.asarray(pk.state.x)
     f = pk.forces
     pairs = np.asarray(f.pairs)
     touching = np.asarray(f.touching)
-    sel = measure.rve(x, np.asarray(pk.state.active), diameter=cfg.measure.rve_diameter, box=pk.box,
-                      radius=np.asarray(pk.templates.radius)[np.asarray(pk.state.template)],
-                      touching_wall=pk.touching_wall())
+    sel = rve(x, np.asarray(pk.state.active), diameter=cfg.measure.rve_diameter, box=pk.box,
+              radius=np.asarray(pk.templates.radius)[np.asarray(pk.state.template)],
+              touching_wall=pk.touching_wall())
     run.save_arrays(f"packing_seed{seed}", x=x, orientation=np.asarray(pk.state.orientation),
                     v=np.asarray(pk.state.v), template=np.asarray(pk.state.template),
                     pairs=pairs[touching], normal_force=np.asarray(f.normal)[touching],
@@ -414,20 +456,9 @@ def _write_outputs(run, cfg: PackingConfig, pk, seed: int, names) -> None:
                     ke_history=pk.ke_history)
     fault_point("outputs")
     nodes, mask = pk.world_nodes()
-    moving = "" if pk.reached_rest else f" — NOT AT REST (max_steps {pk.steps})"
-    if cfg.plots and pk.state.dim == 2:
-        from granjax.viz import plot_force_chains, plot_packing
-
-        center = x[np.asarray(pk.state.active)].mean(axis=0)
-        run.plots_dir.mkdir(parents=True, exist_ok=True)
-        view = _view_box(pk, x)
-        plot_packing(run.plots_dir / f"packing_seed{seed}.png", nodes, mask,
-                     color_index=np.asarray(pk.state.template), labels=names, box=view,
-                     rve=(center, cfg.measure.rve_diameter), title=f"seed {seed}{moving}")
-        plot_force_chains(run.plots_dir / f"force_chains_seed{seed}.png", x, pairs[touching],
-                          np.asarray(f.normal)[touching], outlines=nodes, mask=mask, box=view,
-                          shift=None if f.shift is None else np.asarray(f.shift)[touching],
-                          title=f"force chains, seed {seed}{moving}")
+    if cfg.plots:
+        _plot_packing(run, cfg, pk, seed, names, m, x, nodes, mask, pairs[touching], np.asarray(f.normal)[touching],
+                      None if f.shift is None else np.asarray(f.shift)[touching])
     if cfg.vtk:
         from granjax.io.vtk import write_contacts, write_grains
 

@@ -25,6 +25,31 @@ measure: {rve_diameter: 6.0}
 TIMINGS = ("wall_s", "compile_s_estimate")
 
 
+def assert_png(path: Path) -> None:
+    """``path`` is a PNG picture that decodes, and something is drawn on it (not a blank canvas)."""
+    from matplotlib.image import imread
+
+    path = Path(path)
+    assert path.is_file(), f"{path} was not written"
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    img = imread(path)
+    assert img.ndim == 3 and min(img.shape[:2]) >= 100, f"{path}: {img.shape}"
+    assert (img[..., :3] < 0.9).any(-1).mean() > 0.005, f"{path} is blank"
+
+
+def record_calls(monkeypatch, module, *names) -> list[tuple[str, Path, dict]]:
+    """Wrap ``module``'s functions ``names`` (each still runs): the list gets (name, path, keyword
+    arguments) of every call, so a test sees what a job passed to the plotting functions."""
+    calls = []
+    for name in names:
+        def wrapped(target, *args, _orig=getattr(module, name), _name=name, **kwargs):
+            calls.append((_name, Path(target), kwargs))
+            return _orig(target, *args, **kwargs)
+
+        monkeypatch.setattr(module, name, wrapped)
+    return calls
+
+
 def write_config(folder: Path, text: str = CONFIG, name: str = "pack.yaml") -> Path:
     path = Path(folder) / name
     path.write_text(text)

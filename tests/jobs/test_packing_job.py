@@ -19,7 +19,7 @@ import pytest
 from granjax.cli import main
 from granjax.jobs.runner import FAULT_ENV, fault_hits, reset_faults
 
-from .helpers import assert_same_run, npz, write_config
+from .helpers import assert_png, assert_same_run, npz, record_calls, write_config
 
 #: How often the job passes each fault point in the uninterrupted run of helpers.CONFIG: a
 #: checkpoint every 200 steps and at rest for seed 0 (200 … 1000, 1100: 6), every 200 steps
@@ -38,12 +38,18 @@ def cli(*args) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The uninterrupted run: exit code, stdout, stderr, run folder, fault-point hits."""
+    import granjax.viz
+
     tmp = tmp_path_factory.mktemp("ref")
     cfg = write_config(tmp)
     reset_faults()
-    code, out, err = cli("run", str(cfg), "--out", str(tmp / "runs"), "--name", "ref", "--quiet")
+    with pytest.MonkeyPatch.context() as mp:  # what the job passes to the plotting functions
+        plots = record_calls(mp, granjax.viz, "plot_packing", "plot_force_chains", "plot_rve_study",
+                             "plot_packing_3d")
+        code, out, err = cli("run", str(cfg), "--out", str(tmp / "runs"), "--name", "ref", "--quiet")
     hits = fault_hits()
-    return {"code": code, "out": out, "err": err, "path": tmp / "runs" / "ref", "cfg": cfg, "hits": hits}
+    return {"code": code, "out": out, "err": err, "path": tmp / "runs" / "ref", "cfg": cfg, "hits": hits,
+            "plots": plots}
 
 
 def test_a_packing_that_does_not_settle_is_loud(reference):
@@ -81,6 +87,34 @@ def test_a_packing_that_does_not_settle_is_loud(reference):
     assert npz(path / "packing_seed2.npz")["ke_history"].shape == (1500,)
     assert rec["last_checkpoint"] in ("seed0.npz", "seed2.npz")
     assert (path / "checkpoints" / rec["last_checkpoint"]).is_file()
+
+
+def test_the_pictures_are_pngs_titled_with_the_measures(reference):
+    path = reference["path"]
+    res = json.loads((path / "results.json").read_text())
+    for name in ("packing_seed0", "packing_seed2", "force_chains_seed0", "force_chains_seed2", "rve_study"):
+        assert_png(path / "plots" / f"{name}.png")
+    calls = {(name, p.name): kw for name, p, kw in reference["plots"]}
+    assert sorted(calls) == [("plot_force_chains", "force_chains_seed0.png"),
+                             ("plot_force_chains", "force_chains_seed2.png"),
+                             ("plot_packing", "packing_seed0.png"), ("plot_packing", "packing_seed2.png"),
+                             ("plot_rve_study", "rve_study.png")]  # 2D: no 3D view
+    nan = float("nan")
+    for seed in (0, 2):
+        row = res["per_seed"][str(seed)]
+        for name, fig in (("plot_packing", "packing"), ("plot_force_chains", "force_chains")):
+            kw = calls[(name, f"{fig}_seed{seed}.png")]
+            # the RVE's φ and Z of results.json (a NaN is null there), and whether at rest
+            for arg, key in (("phi", "phi"), ("z", "Z")):
+                assert kw[arg] == pytest.approx(nan if row[key] is None else row[key], nan_ok=True)
+            assert kw["at_rest"] is row["reached_rest"]
+            assert kw["title"].startswith(f"{'force chains, ' if fig == 'force_chains' else ''}seed {seed}: "
+                                          "12 grains")
+        assert ("stopped at max_steps = 1,500" in kw["title"]) is (seed == 2)
+    kw = calls[("plot_packing", "packing_seed0.png")]
+    assert kw["labels"] == ["disk", "ellipse"] and kw["rve"][1] == 6.0
+    kw = calls[("plot_rve_study", "rve_study.png")]
+    assert kw["labels"] == ["seed 0", "seed 2"] and kw["rve_diameter"] == 6.0
 
 
 def test_the_uninterrupted_run_passes_every_fault_point(reference):
