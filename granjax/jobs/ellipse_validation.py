@@ -7,6 +7,11 @@ identical frictionless ellipses of the same area by pluviation (§5.2) and
 measures φ (set-Voronoi) and Z in the RVE. Expected (thesis §5.5): φ
 oscillates about 0.88 for A from 1 to 0.5 and decreases below 0.5;
 frictionless disks pack almost hexagonally with φ slightly below 0.9.
+
+Writes results.json (one row per A and seed; ``table``: per A the mean and sample
+std over seeds of φ and Z, and the number of seeds) and
+``plots/phi_z_vs_aspect_ratio.png`` (fig 5.8: φ and Z against A, error bars one
+sample std over the seeds, the thesis' φ ≈ 0.88 dashed).
 """
 
 from __future__ import annotations
@@ -83,13 +88,14 @@ def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str,
     table = []
     for A in cfg.aspect_ratios:
         sel = [rows[f"{A:.3f}/{s}"] for s in cfg.seeds]
-        phi = np.array([r["phi"] for r in sel])
-        z = np.array([r["Z"] for r in sel])
+        # NaN (an RVE without a closed set-Voronoi cell) is read back from results.json as None
+        phi = np.array([np.nan if r["phi"] is None else r["phi"] for r in sel], float)
+        z = np.array([np.nan if r["Z"] is None else r["Z"] for r in sel], float)
         table.append({"A": A, "phi_mean": float(phi.mean()), "Z_mean": float(z.mean()),
                       "phi_std": float(phi.std(ddof=1)) if len(phi) > 1 else 0.0,
-                      "Z_std": float(z.std(ddof=1)) if len(z) > 1 else 0.0,
+                      "Z_std": float(z.std(ddof=1)) if len(z) > 1 else 0.0, "n_seeds": len(sel),
                       "all_at_rest": all(r["reached_rest"] for r in sel)})
-    _plot(run, table)
+    _plot(run, cfg, table)
     moving = sorted(k for k, r in rows.items() if not r["reached_rest"])
     return {"rows": rows, "table": table, "all_at_rest": not moving,
             "warnings": [f"{len(moving)} packing(s) did not reach rest within setup.max_steps = "
@@ -97,23 +103,12 @@ def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str,
                          "grains still moving"] if moving else []}
 
 
-def _plot(run, table) -> None:
-    from matplotlib.figure import Figure
+def _plot(run, cfg: EllipseValidationConfig, table) -> None:
+    """``plots/phi_z_vs_aspect_ratio.png``: fig 5.8 (`granjax.viz.plot_phi_z_vs_aspect_ratio`)."""
+    from granjax.viz import plot_phi_z_vs_aspect_ratio
 
-    A = np.array([t["A"] for t in table])
-    fig = Figure(figsize=(7, 3.2))
-    for k, (name, label) in enumerate((("phi", "packing fraction φ"), ("Z", "coordination number Z"))):
-        ax = fig.add_subplot(1, 2, k + 1)
-        ax.errorbar(A, [t[f"{name}_mean"] for t in table], yerr=[t[f"{name}_std"] for t in table],
-                    marker="o", capsize=3, label="granjax")
-        if name == "phi":
-            ax.axhline(0.88, color="grey", ls="--", lw=1, label="thesis: ≈ 0.88 for A ≥ 0.5")
-        ax.set_xlabel("aspect ratio A")
-        ax.set_ylabel(label)
-        ax.invert_xaxis()
-        ax.legend(fontsize="small")
-    fig.tight_layout()
-    run.savefig(fig, "phi_z_vs_aspect_ratio")
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_phi_z_vs_aspect_ratio(run.plots_dir / "phi_z_vs_aspect_ratio.png", table, n_grains=cfg.n_grains)
 
 
 ELLIPSE_VALIDATION_JOB = JobSpec(name="ellipse_validation", func=ellipse_validation,

@@ -16,8 +16,10 @@ the box (`granjax.packing.pluviate`, §5.2) for every seed, and φ
 Writes: results.json (one row per point and seed: φ, Z, steps, rest flag,
 wall time; per point mean and std over seeds), ``maps.npz`` (``R``, ``C``,
 ``A`` axes and ``phi`` / ``Z`` means [nR, nC, nA], NaN where not packed),
-``plots/phi_Z_maps.png`` (fig 5.5a layout: top row φ, bottom row Z, one
-column per C, A rows × R columns). Resumable: ``granjax run --resume RUN``
+``plots/phi_Z_maps.png`` (fig 5.5a layout, `granjax.viz.plot_phi_z_maps`: top
+row φ, bottom row Z, one column per convexity C that holds packed points, A rows
+× R columns cropped to the packed points, each cell's mean over seeds written in
+it). Resumable: ``granjax run --resume RUN``
 skips the (point, seed) packings already in results.json.
 """
 
@@ -95,34 +97,11 @@ def _points(cfg, lib):
     return groups
 
 
-def plot_maps(path, axes, phi, z):
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from granjax.viz import plot_map
-
-    Rs, Cs, As = axes
-    # Columns: the convexities that hold packed points (all of them when none does); one
-    # colour range per row, shared by its panels, so the columns compare.
-    cols = [j for j in range(len(Cs)) if np.isfinite(phi[:, j, :]).any()] or list(range(len(Cs)))
-    fig, panels = plt.subplots(2, len(cols), squeeze=False, figsize=(4.2 * len(cols) + 0.6, 7.0))
-    for row, (vals, label) in enumerate(((phi, "φ"), (z, "Z"))):
-        fin = vals[np.isfinite(vals)]
-        lo, hi = (float(fin.min()), float(fin.max())) if fin.size else (None, None)
-        for c, j in enumerate(cols):
-            plot_map(panels[row, c], vals[:, j, :].T, x=Rs, y=As, label=label, xlabel="R", ylabel="A",
-                     annotate=True, title=f"C = {Cs[j]:.2f}", vmin=lo, vmax=hi)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
 def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     """Pack grains cloned at each (R, C, A) point; φ and Z maps (fig 5.5)."""
     from granjax.cloning import ShapeLibrary
     from granjax.packing import pluviate
+    from granjax.viz import plot_phi_z_maps
 
     lib = ShapeLibrary.load(cfg.library)
     groups = _points(cfg, lib)
@@ -167,7 +146,7 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
                         "Z_mean": float(zz.mean()), "Z_std": float(zz.std()), "n_seeds": len(sel)})
     run.save_arrays("maps", R=Rs, C=Cs, A=As, phi=phi, Z=z)
     run.plots_dir.mkdir(parents=True, exist_ok=True)
-    plot_maps(run.plots_dir / "phi_Z_maps.png", (Rs, Cs, As), phi, z)
+    plot_phi_z_maps(run.plots_dir / "phi_Z_maps.png", (Rs, Cs, As), phi, z)
     moving = [f"{r['point']}/{r['seed']}" for r in rows if not r["reached_rest"]]
     return {"rows": rows, "points": summary, "n_points_packed": len(summary),
             "n_points_skipped": n_too_few, "n_points_left_out": len(groups) - n_too_few - len(usable),

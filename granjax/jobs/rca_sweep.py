@@ -121,67 +121,6 @@ def distances(target: np.ndarray, achieved: np.ndarray) -> dict[str, dict[str, f
     return out
 
 
-def plot_grid(path, axes, lib, example, *, columns: int = 0, title: str | None = None):
-    """Fig 5.3 layout: one panel per C; A rows, R columns; one grain per point, empty if none."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    Rs, Cs, As = axes
-    nc = len(Cs)
-    cols = nc if columns in (0, None) else min(columns, nc)
-    rows = -(-nc // cols)
-    cell = 0.55
-    fig, panels = plt.subplots(rows, cols, squeeze=False,
-                               figsize=(cols * (len(Rs) * cell + 0.8), rows * (len(As) * cell + 1.3)))
-    for p, ax in enumerate(panels.ravel()):
-        if p >= nc:
-            ax.axis("off")
-            continue
-        ax.set_title(f"C = {Cs[p]:.2f}")
-        ax.set_xlim(-0.5, len(Rs) - 0.5)
-        ax.set_ylim(-0.5, len(As) - 0.5)
-        ax.set_aspect("equal")
-        ax.set_xticks(range(len(Rs)), [f"{r:.1f}" for r in Rs], fontsize="x-small")
-        ax.set_yticks(range(len(As)), [f"{a:.1f}" for a in As], fontsize="x-small")
-        ax.set_xlabel("R")
-        ax.set_ylabel("A")
-        for i in range(len(Rs)):
-            for k in range(len(As)):
-                ax.add_patch(plt.Rectangle((i - 0.5, k - 0.5), 1, 1, fill=False, lw=0.4, color="0.6"))
-                e = int(example[i, p, k])
-                if e < 0:
-                    continue
-                o = lib.outlines[e] - lib.outlines[e].mean(axis=0)
-                o = o / (2.2 * np.max(np.linalg.norm(o, axis=1)))
-                ax.fill(i + o[:, 0], k + o[:, 1], color="0.25", lw=0)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
-def plot_success(path, axes, rate):
-    """Success rate per grid point: one map per C (A rows, R columns)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from granjax.viz import plot_map
-
-    Rs, Cs, As = axes
-    fig, panels = plt.subplots(1, len(Cs), squeeze=False, figsize=(4.2 * len(Cs), 3.6))
-    for j, ax in enumerate(panels[0]):
-        plot_map(ax, rate[:, j, :].T, x=Rs, y=As, label="success rate", xlabel="R", ylabel="A",
-                 annotate=True, title=f"C = {Cs[j]:.2f}", cmap="viridis")
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
 def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
     """Clone the (R, C, A) grid of §5.1; library, success rates, fig 5.3 grid, distances."""
     from granjax.cloning import clone_library
@@ -218,11 +157,7 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
     complete = len(lib) == len(targets)
     run.save_arrays("sweep", R=axes[0], C=axes[1], A=axes[2], success_rate=rate, example=example,
                     realisations_done=tried)
-    run.plots_dir.mkdir(parents=True, exist_ok=True)
-    plot_grid(run.plots_dir / "rca_grid.png", axes, lib, example, columns=cfg.figure_columns,
-              title=f"{int(lib.success.sum())} of {len(lib)} clones succeeded "
-                    f"({int(tried.min())}–{int(tried.max())} of {cfg.realisations} realisations per point)")
-    plot_success(run.plots_dir / "success_rate.png", axes, rate)
+    _plot(run, cfg, axes, lib, example, rate, tried)
     ok = lib.success
     points = [{"R": float(axes[0][i]), "C": float(axes[1][j]), "A": float(axes[2][k]),
                "success_rate": float(rate[i, j, k]), "realisations": int(tried[i, j, k])}
@@ -241,6 +176,20 @@ def rca_sweep(cfg: RCASweepConfig, run, progress) -> dict[str, Any]:
                              "total": float(wall.sum())},
         "ga_params": dataclasses.asdict(cfg.ga),
     }
+
+
+def _plot(run, cfg: RCASweepConfig, axes, lib, example, rate, tried) -> None:
+    """``plots/rca_grid.png`` (fig 5.3) and ``plots/success_rate.png`` (`granjax.viz.figures`)."""
+    from granjax.viz import plot_rca_grid, plot_success_rate
+
+    lo, hi = int(tried.min()), int(tried.max())
+    per_point = f"{lo} of {cfg.realisations}" if lo == hi else f"{lo}–{hi} of {cfg.realisations}"
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_rca_grid(run.plots_dir / "rca_grid.png", axes, lib.outlines, example, columns=cfg.figure_columns,
+                  title=f"{int(lib.success.sum())} of {len(lib)} clones succeeded ({per_point} realisations "
+                        "per point)\neach cell: the lowest-cost successful clone (empty: none succeeded)")
+    # the colour bar names the realisations per point when every point has had the same number
+    plot_success_rate(run.plots_dir / "success_rate.png", axes, rate, realisations=hi if lo == hi else None)
 
 
 RCA_SWEEP_JOB = JobSpec(name="rca_sweep", func=rca_sweep, schema=RCASweepConfig, check=check)

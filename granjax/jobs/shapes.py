@@ -8,7 +8,8 @@ Config (``configs/shapes_demo.yaml``)::
       - {kind: ellipse, params: {a: 2.0, b: 1.0}, name: "ellipse 2:1"}
     density: 2650.0
 
-Writes ``plots/shapes_2d.png`` / ``plots/shapes_3d.png``, ``templates_2d.npz`` /
+Writes ``plots/shapes_2d.png`` / ``plots/shapes_3d.png`` (one panel per shape, its
+area or volume and, for 2D shapes, its R, C, A in the panel's title), ``templates_2d.npz`` /
 ``templates_3d.npz`` (the stacked `GrainTemplates` arrays), ``vtk/shapes_2d.vtp``
 and results.json with per shape: area or volume, mass, inertia, bounding
 radius, node count and, for 2D shapes when `granjax.shape` provides them, the
@@ -202,13 +203,18 @@ def shapes_job(cfg: ShapesConfig, run, progress) -> dict[str, Any]:
         if not sel:
             continue
         names = [n for n, _ in sel]
+        # R, C, A in each panel's title where they were computed (2D shapes)
+        desc = [r.get("descriptors") for r in rows if r["dim"] == d]
         batch = stack([t for _, t in sel])
         run.save_arrays(f"templates_{d}d", **{f: np.asarray(getattr(batch, f)) for f in (
             "phi", "origin", "spacing", "grid_shape", "nodes", "node_weight", "node_mask", "volume", "mass",
             "inertia", "radius", "density")}, names=np.asarray(names))
         run.plots_dir.mkdir(parents=True, exist_ok=True)
+        title = f"{len(sel)} canonical {d}D shape{'s' if len(sel) != 1 else ''}"
+        if any(desc):
+            title += "\nR roundness, C convexity, A aspect ratio (eqs 5.1–5.3)"
         plot_templates(run.plots_dir / f"shapes_{d}d.png", batch, names=names, columns=cfg.columns,
-                       title=f"{len(sel)} canonical {d}D shapes")
+                       title=title, descriptors=desc if any(desc) else None)
         if cfg.vtk:
             # lay the shapes out in a row, two bounding radii apart
             rad = np.asarray(batch.radius)

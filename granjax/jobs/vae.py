@@ -27,7 +27,7 @@ from granjax.latent.train import TrainConfig
 from granjax.latent.vae import CPU_CONFIG, VAEConfig
 
 __all__ = ["DataConfig", "VAE_LATENT_DIM_JOB", "VAE_TRAIN_JOB", "VaeLatentDimConfig", "VaeTrainConfig",
-           "grid_figure", "vae_latent_dim_job", "vae_train_job"]
+           "vae_latent_dim_job", "vae_train_job"]
 
 
 @dataclass(frozen=True)
@@ -120,31 +120,11 @@ def _quality(model, held_out, n_rca):
     return ev, out
 
 
-def grid_figure(images: np.ndarray, values: np.ndarray, *, axes=(2, 3), title: str = ""):
-    """A fig-5.1c style picture: decoded grains [n, n, 64, 64] on the grid of z_L axes ``axes``."""
-    from matplotlib.figure import Figure
-
-    n = images.shape[0]
-    fig = Figure(figsize=(0.9 * n + 1, 0.9 * n + 1))
-    for i in range(n):
-        for j in range(n):
-            ax = fig.add_subplot(n, n, (n - 1 - j) * n + i + 1)  # z_L axes[0] → right, axes[1] → up
-            ax.imshow(images[i, j] > 0.5, cmap="gray_r", interpolation="nearest")
-            ax.set_xticks([]); ax.set_yticks([])
-            if j == 0:
-                ax.set_xlabel(f"{values[i]:.1f}", fontsize=7)
-            if i == 0:
-                ax.set_ylabel(f"{values[j]:.1f}", fontsize=7)
-    fig.supxlabel(f"z_L,{axes[0] + 1}"); fig.supylabel(f"z_L,{axes[1] + 1}")
-    if title:
-        fig.suptitle(title)
-    return fig
-
-
 def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
     """Train the grain VAE, evaluate it on held-out grains, map the latent space S."""
-    from granjax.latent import LatentSpace, physicality_report, restore
     from granjax.io.results import device_info
+    from granjax.latent import LatentSpace, physicality_report, restore
+    from granjax.viz import plot_latent_grid, plot_reconstructions
 
     t0 = time.perf_counter()
     ds, tr, te = _dataset(cfg, progress)
@@ -160,10 +140,13 @@ def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
     axes, fixed = ((2, 3), None) if space.dim >= 4 else ((0, 1), {})
     grid, values = space.subspace_grid(axes, fixed=fixed)
     decoded = np.asarray(space.decode(grid))
-    run.savefig(grid_figure(decoded, values, axes=axes, title="decoded grains over S (eq 5.6)"), "latent_grid_S")
+    where = "S (eq 5.6)" if space.dim >= 4 else "the plane of the first two PCA axes (S needs d ≥ 4)"
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_latent_grid(run.plots_dir / "latent_grid_S.png", decoded, values, axes=axes,
+                     title=f"decoded grains over {where}, latent size d = {space.dim}")
     wide, wvalues = space.subspace_grid(axes, fixed=fixed, lo=-8.0, hi=8.0, spacing=1.6)
-    run.savefig(grid_figure(np.asarray(space.decode(wide)), wvalues, axes=axes, title="S out to ±8"),
-                "latent_grid_S_wide")
+    plot_latent_grid(run.plots_dir / "latent_grid_S_wide.png", np.asarray(space.decode(wide)), wvalues, axes=axes,
+                     title=f"decoded grains over {where} out to ±8, latent size d = {space.dim}")
     from granjax.latent import check_physical
 
     phys_grid = np.array([[check_physical(im).physical for im in row] for row in decoded])
@@ -172,7 +155,8 @@ def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
     k = min(8, len(held_out))
     run.save_arrays("vae_eval", held_out=held_out[:k], reconstructions=ev.reconstructions[:k],
                     iou=ev.iou, grid=grid, grid_images=decoded, mu_train_pca_scale=space.scale)
-    run.savefig(_recon_figure(held_out[:k], ev.reconstructions[:k]), "reconstructions")
+    plot_reconstructions(run.plots_dir / "reconstructions.png", held_out[:k], ev.reconstructions[:k],
+                         iou=np.asarray(ev.iou)[:k])
     return {"n_images": len(ds), "sources": {s: int((ds.source == s).sum()) for s in np.unique(ds.source)},
             "n_train": int(len(tr)), "n_held_out": int(len(te)), "model": dataclasses.asdict(cfg.model),
             "history": res.history, "timing": res.timing, "held_out": quality,
@@ -180,23 +164,10 @@ def vae_train_job(cfg: VaeTrainConfig, run, progress) -> dict[str, Any]:
             "pca_scale": space.scale.tolist(), "device": device_info().get("device_kind")}
 
 
-def _recon_figure(originals, recons):
-    from matplotlib.figure import Figure
-
-    k = len(originals)
-    fig = Figure(figsize=(1.2 * k, 2.6))
-    for i in range(k):
-        for r, (img, name) in enumerate(((originals[i], "input"), (recons[i], "decode(μ)"))):
-            ax = fig.add_subplot(2, k, r * k + i + 1)
-            ax.imshow(img, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-            ax.set_xticks([]); ax.set_yticks([])
-            if i == 0:
-                ax.set_ylabel(name, fontsize=8)
-    return fig
-
-
 def vae_latent_dim_job(cfg: VaeLatentDimConfig, run, progress) -> dict[str, Any]:
     """Held-out reconstruction quality (IoU, (R, C, A) error) vs latent size d."""
+    from granjax.viz import plot_quality_vs_d
+
     ds, tr, te = _dataset(cfg, progress)
     images, held_out = ds.images[tr], ds.images[te]
     rows = []
@@ -208,26 +179,9 @@ def vae_latent_dim_job(cfg: VaeLatentDimConfig, run, progress) -> dict[str, Any]
         rows.append({"d": int(d), **q, "train_loss": res.history[-1]["loss"], "train_run_s": res.timing["run_s"],
                      "images_per_s": res.timing["images_per_s"]})
         run.write_results({"rows": rows})
-    run.savefig(_dim_figure(rows), "quality_vs_d")
+    run.plots_dir.mkdir(parents=True, exist_ok=True)
+    plot_quality_vs_d(run.plots_dir / "quality_vs_d.png", rows)
     return {"rows": rows, "n_train": int(len(tr)), "n_held_out": int(len(te))}
-
-
-def _dim_figure(rows):
-    from matplotlib.figure import Figure
-
-    d = [r["d"] for r in rows]
-    fig = Figure(figsize=(7, 3))
-    ax = fig.add_subplot(1, 2, 1)
-    ax.plot(d, [r["iou_mean"] for r in rows], "o-", label="mean")
-    ax.plot(d, [r["iou_p10"] for r in rows], "s--", label="10th percentile")
-    ax.set_xscale("log", base=2); ax.set_xlabel("latent size d"); ax.set_ylabel("held-out IoU"); ax.legend()
-    ax = fig.add_subplot(1, 2, 2)
-    for n in "RCA":
-        if f"rca_abs_error_{n}" in rows[0]:
-            ax.plot(d, [r[f"rca_abs_error_{n}"] for r in rows], "o-", label=n)
-    ax.set_xscale("log", base=2); ax.set_xlabel("latent size d"); ax.set_ylabel("mean |error|"); ax.legend()
-    fig.tight_layout()
-    return fig
 
 
 VAE_TRAIN_JOB = JobSpec(name="vae_train", func=vae_train_job, schema=VaeTrainConfig)

@@ -13,6 +13,16 @@ from granjax.jobs import run_config
 from granjax.jobs.rca_packing_sweep import point_templates
 
 
+def assert_png(path):
+    """``path`` is a PNG picture that decodes, and something is drawn on it (not a blank canvas)."""
+    from matplotlib.image import imread
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    img = imread(path)
+    assert img.ndim == 3 and min(img.shape[:2]) >= 100, f"{path}: {img.shape}"
+    assert (img[..., :3] < 0.9).any(-1).mean() > 0.005, f"{path} is blank"
+
+
 def _ellipse(a, b, n=500):
     t = 2 * np.pi * np.arange(n) / n
     return np.stack([a * np.cos(t), b * np.sin(t)], -1)
@@ -64,7 +74,7 @@ def test_packing_sweep_job_packs_reached_points_and_skips_others(tmp_path):
         # A = 0.5 (index 0) had no successful clone: blank (NaN) cell of fig 5.5.
         assert np.isnan(phi[0, 0, 0])
         np.testing.assert_equal(phi[0, 0, 1], phi_row)
-    assert (run.path / "plots" / "phi_Z_maps.png").stat().st_size > 1000
+    assert_png(run.path / "plots" / "phi_Z_maps.png")
 
 
 def test_packing_sweep_needs_a_library(tmp_path):

@@ -13,6 +13,16 @@ from granjax.shape import descriptors2d as d2
 
 from granjax.jobs.rca_sweep import RCASweepConfig, distances, grid_axis, sweep_targets
 
+
+def assert_png(path):
+    """``path`` is a PNG picture that decodes, and something is drawn on it (not a blank canvas)."""
+    from matplotlib.image import imread
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    img = imread(path)
+    assert img.ndim == 3 and min(img.shape[:2]) >= 100, f"{path}: {img.shape}"
+    assert (img[..., :3] < 0.9).any(-1).mean() > 0.005, f"{path} is blank"
+
 TINY = {"job": "rca_sweep", "R": [0.6, 0.6, 0.1], "C": [0.95, 1.0, 0.05], "A": [0.6, 0.6, 0.1],
         "realisations": 1, "seed": 3, "ga": {"max_generations": 4, "population": 8}, "batch_size": 1}
 
@@ -62,8 +72,8 @@ def test_sweep_job_writes_library_rates_figure_and_resumes(tmp_path):
         # One realisation per point: the rate is that clone's success flag.
         np.testing.assert_array_equal(rate[0, :, 0], lib.success.astype(float))
         np.testing.assert_array_equal(example[0, :, 0] >= 0, lib.success)
-    assert (run.path / "plots" / "rca_grid.png").stat().st_size > 1000
-    assert (run.path / "plots" / "success_rate.png").stat().st_size > 1000
+    assert_png(run.path / "plots" / "rca_grid.png")
+    assert_png(run.path / "plots" / "success_rate.png")
     res = json.loads((run.path / "results.json").read_text())
     assert res["n_clones"] == 2 and res["n_success"] == int(lib.success.sum())
     # The recorded achieved values are those of the outlines (re-measured
