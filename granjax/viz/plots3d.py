@@ -147,7 +147,7 @@ def plot_packing_3d(target, nodes, mask=None, *, color_index=None, colors=None, 
     ax.view_init(elev=elev, azim=azim)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m), up")
+    ax.set_zlabel("z (m), up", labelpad=10)  # clear of the tick labels
     if handles:
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize="small")
     set_title(ax, title, phi=phi, z=z, at_rest=at_rest, note=note)
