@@ -83,7 +83,7 @@ def enthalpy_terms(q, aux, layout: Layout):
     if layout.d == 2:
         ori = aux["ori_ref"] + a
     else:
-        ori = quat_mul(rotvec_quat(a), aux["ori_ref"])
+        ori = jax.vmap(quat_mul)(rotvec_quat(a), aux["ori_ref"])
     st = aux["state"].replace(x=x, orientation=ori)
     c = aux["contacts"]
     # the list is exact while `cell.moved` ≤ skin (the solver's own test): trusted here, so
@@ -100,5 +100,5 @@ def orientation(ori_ref, a, d: int):
     """Orientations at rotation increments a about the reference ones."""
     if d == 2:
         return ori_ref + a
-    q = quat_mul(rotvec_quat(a), ori_ref)
+    q = jax.vmap(quat_mul)(rotvec_quat(a), ori_ref)
     return q / jnp.linalg.norm(q, axis=-1, keepdims=True)

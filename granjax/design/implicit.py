@@ -24,6 +24,7 @@ host (θ must be concrete: use it under `jax.grad`, not inside `jax.jit`), so
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import Callable
 
@@ -67,60 +68,74 @@ def _stiffness(jammed: Jammed) -> float:
     return 0.25 / (fp.dt_max ** 2 * 2 * d)  # k_c of `_fire_params`: dt_max = 0.5 / √(2 d k_c)
 
 
+@functools.lru_cache(maxsize=16)
+def _adjoint_program(layout: Layout, shape_fn: Callable, rotations: bool, maxiter: int):
+    """One compiled program per (layout, shape family, rotations, maxiter): the adjoint solve
+    and θ̄ as a function of arrays only, so an optimisation loop compiles it once."""
+
+    @jax.jit
+    def solve(q0, theta, aux, scale, eps, cot):
+        n, d = layout.n, layout.d
+        dtype = q0.dtype
+
+        def grad_q(q, th):
+            a = {**aux, "templates": shape_fn(th)}
+            return jax.grad(lambda qq: enthalpy_terms(qq, a, layout)[0])(q)
+
+        m = _measure_fn(layout, aux, shape_fn)
+        _, vjp_m = jax.vjp(m, q0, theta)
+        b, m_theta = vjp_m(cot)
+        # translations of the whole packing in the scaled coordinates (unit vectors)
+        trans = []
+        for k in range(d):
+            t = jnp.zeros(layout.size, dtype).at[k:n * d:d].set(1.0) * scale
+            trans.append(t / jnp.linalg.norm(t))
+        free = layout.free(rotations, dtype)  # fixed orientations stay fixed
+        proj = lambda v: free * (v - sum(t * jnp.vdot(t, v) for t in trans))
+
+        def op(v):  # D⁻¹ A D⁻¹ v, translations projected out, + ε v
+            w = proj(v) / scale
+            hv = jax.jvp(lambda q: grad_q(q, theta), (q0,), (w,))[1]
+            return proj(hv / scale) + eps * v
+
+        rhs = proj(b / scale)
+        rhs_norm = jnp.linalg.norm(rhs)
+        lam_s, _ = jax.scipy.sparse.linalg.cg(op, rhs, tol=1e-12, maxiter=maxiter)
+        res = jnp.linalg.norm(op(lam_s) - rhs) / jnp.where(rhs_norm > 0, rhs_norm, 1.0)
+        lam = jnp.where(rhs_norm > 0, proj(lam_s) / scale, 0.0)
+        _, vjp_g = jax.vjp(lambda th: grad_q(q0, th), theta)
+        (g_theta,) = vjp_g(lam)
+        return m_theta - g_theta, res
+
+    return solve
+
+
 def implicit_vjp(jammed: Jammed, shape_fn: Callable, theta, cotangent: dict, *,
                  tikhonov: float = 1e-9, solve_tol: float = 1e-6, maxiter: int | None = None):
     """θ̄ = cotangentᵀ dm/dθ for the measures m = {"phi", "cell"} of ``jammed``, whose grains
     are ``shape_fn(theta)`` (the templates of ``jammed``). Raises `SingularHessianError`
-    when the adjoint solve's relative residual exceeds ``solve_tol``."""
+    when the adjoint solve's relative residual exceeds ``solve_tol``. The solve is compiled
+    once per grain count, shape family (``shape_fn``, by identity) and ``maxiter``."""
     n, d = jammed.n_grains, jammed.dim
     layout = Layout(n, d)
     aux = reference_aux(jammed)
     q0 = reference_q(jammed)
     dtype = q0.dtype
     theta = jnp.asarray(theta)
-
-    def grad_q(q, th):
-        a = {**aux, "templates": shape_fn(th)}
-        return jax.grad(lambda qq: enthalpy_terms(qq, a, layout)[0])(q)
-
-    m = _measure_fn(layout, aux, shape_fn)
     cot = {k: jnp.asarray(cotangent.get(k, 0.0), dtype) for k in ("phi", "cell")}
-    _, vjp_m = jax.vjp(m, q0, theta)
-    b, m_theta = vjp_m(cot)
-
     r_mean = float(np.mean(np.asarray(jammed.templates.radius)[np.asarray(jammed.state.template)]))
     scale = layout.scale(jnp.asarray(jammed.cell, dtype), r_mean, dtype)
-    # translations of the whole packing in the scaled coordinates (unit vectors)
-    trans = []
-    for a in range(d):
-        t = jnp.zeros(layout.size, dtype).at[a:n * d:d].set(1.0) * scale
-        trans.append(t / jnp.linalg.norm(t))
-    free = layout.free(jammed.setup.rotations, dtype)  # fixed orientations stay fixed
-    proj = lambda v: free * (v - sum(t * jnp.vdot(t, v) for t in trans))
-    eps = tikhonov * _stiffness(jammed)
-
-    @jax.jit
-    def op(v):  # D⁻¹ A D⁻¹ v, translations projected out, + ε v
-        w = proj(v) / scale
-        hv = jax.jvp(lambda q: grad_q(q, theta), (q0,), (w,))[1]
-        return proj(hv / scale) + eps * v
-
-    rhs = proj(b / scale)
-    if float(jnp.linalg.norm(rhs)) == 0.0:
-        lam = jnp.zeros_like(q0)
-    else:
-        it = maxiter if maxiter is not None else 20 * layout.size
-        lam_s, _ = jax.scipy.sparse.linalg.cg(op, rhs, tol=1e-12, maxiter=it)
-        res = float(jnp.linalg.norm(op(lam_s) - rhs) / jnp.linalg.norm(rhs))
-        if not np.isfinite(res) or res > solve_tol:
-            raise SingularHessianError(
-                f"the adjoint solve of the jammed packing did not converge (relative residual "
-                f"{res:.3g} > {solve_tol:g}): the state is not a stable minimum, or the Hessian "
-                "is singular beyond its translations and rattlers")
-        lam = proj(lam_s) / scale
-    _, vjp_g = jax.vjp(lambda th: grad_q(q0, th), theta)
-    (g_theta,) = vjp_g(lam)
-    return m_theta - g_theta
+    eps = jnp.asarray(tikhonov * _stiffness(jammed), dtype)
+    it = maxiter if maxiter is not None else 20 * layout.size
+    solve = _adjoint_program(layout, shape_fn, bool(jammed.setup.rotations), int(it))
+    g, res = solve(q0, theta, aux, scale, eps, cot)
+    res = float(res)
+    if not np.isfinite(res) or res > solve_tol:
+        raise SingularHessianError(
+            f"the adjoint solve of the jammed packing did not converge (relative residual "
+            f"{res:.3g} > {solve_tol:g}): the state is not a stable minimum, or the Hessian "
+            "is singular beyond its translations and rattlers")
+    return g
 
 
 class DifferentiableJam:
@@ -130,7 +145,8 @@ class DifferentiableJam:
 
     Each call jams afresh from the same random start (``key``) — or, with
     ``warm_start=True``, from the previous call's jammed state (a continuation as θ
-    changes: the same packing followed). ``last`` holds the latest `Jammed`.
+    changes: the same packing followed). ``last`` holds the latest `Jammed`, ``last_theta``
+    and ``last_measures`` (floats) its θ and measures.
     """
 
     def __init__(self, shape_fn: Callable, counts, *, setup: JamSetup, key=None,
@@ -145,6 +161,8 @@ class DifferentiableJam:
         self.warm_start = warm_start
         self.solve_kw = solve_kw
         self.last: Jammed | None = None
+        self.last_theta = None
+        self.last_measures: dict = {}
         self._store: dict = {}
         self._next = itertools.count()
 
@@ -175,19 +193,22 @@ class DifferentiableJam:
                             "concrete θ (under jax.grad is fine, inside jax.jit is not)") from None
         templates = self.shape_fn(jnp.asarray(theta_c))
         init = self.last if (self.warm_start and self.last is not None) else self.init
+        # the last packing's buffers: one compiled minimiser for the whole loop over θ
+        caps = self.last.contacts.capacities if self.last is not None else None
         jammed = jam(templates, self.counts, setup=self.setup, key=self.key if init is None else None,
-                     init=init)
+                     init=init, capacities=caps)
         if not jammed.converged:
             raise NotJammedError(f"the packing did not jam within {self.setup.max_steps} steps "
                                  f"(residuals {jammed.residual}); raise JamSetup.max_steps or "
                                  "the pressure")
         self.last = jammed
+        self.last_theta = theta_c
         from granjax.design.measures import measures
 
         mm = measures(jammed)
         dtype = jammed.state.x.dtype
-        out = {"phi": jnp.asarray(mm["phi"], dtype), "cell": jnp.asarray(mm["cell"], dtype),
-               "Z": jnp.asarray(mm["Z"], dtype), "pressure": jnp.asarray(mm["pressure"], dtype)}
+        self.last_measures = {k: float(mm[k]) for k in ("phi", "cell", "Z", "pressure")}
+        out = {k: jnp.asarray(v, dtype) for k, v in self.last_measures.items()}
         return out, jammed
 
     def __call__(self, theta) -> dict:

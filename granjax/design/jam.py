@@ -20,12 +20,13 @@ fewer than d + 1 contacts, removed iteratively) carry no force and are excluded 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import jax
@@ -145,18 +146,44 @@ def _fire_params(setup: JamSetup, templates, r_mean: float, d: int) -> FireParam
     return FireParams(dt_max=dt_max, dt_start=0.1 * dt_max, dt_min=1e-4 * dt_max)
 
 
-_cell_contacts = jax.jit(cell_contacts, static_argnames=("caps", "skin"))
+_cell_contacts = jax.jit(cell_contacts, static_argnames=("caps",))
+
+
+class _Fire(NamedTuple):
+    """FireParams with traced time steps (inside the compiled solver)."""
+
+    dt_max: Any
+    dt_start: Any
+    dt_min: Any
+    n_delay: int
+    f_inc: float
+    f_dec: float
+    alpha_start: float
+    f_alpha: float
+
+
+def _fire_arrays(fire: FireParams, dtype) -> dict:
+    """The shape-dependent part of FireParams (the time steps), as arrays for the solver's ref."""
+    return {k: jnp.asarray(getattr(fire, k), dtype) for k in ("dt_max", "dt_start", "dt_min")}
+
+
+def _fire_of(fire: FireParams, ref) -> _Fire:
+    return _Fire(ref["dt"]["dt_max"], ref["dt"]["dt_start"], ref["dt"]["dt_min"], fire.n_delay,
+                 fire.f_inc, fire.f_dec, fire.alpha_start, fire.f_alpha)
 
 
 @functools.lru_cache(maxsize=16)
-def _solver(layout: Layout, fire: FireParams, r_max: float, skin: float, tol: tuple,
-            rotations: bool):
+def _solver(layout: Layout, fire: FireParams, tol: tuple, rotations: bool):
     """The compiled minimiser: FIRE steps on the scaled degrees of freedom, the contact list
     rebuilt in the loop whenever it could be stale (`granjax.design.cell.moved`), until the
     packing is converged, a buffer overflows (the host grows it and calls again) or the step
     budget of the call is spent. The reference (cell side, orientations, positions of the
     build) moves with every rebuild: s is wrapped into the cell, a and ℓ are folded into the
-    reference and restart at 0, and the velocities follow the new scaling."""
+    reference and restart at 0, and the velocities follow the new scaling.
+
+    Compiled once per (layout, FIRE constants, tolerances, rotations): what depends on the
+    grains' shape (time steps, skin, the largest radius, the templates) travels in ``ref``
+    as arrays, so a shape optimisation loop does not recompile (only a buffer growth does)."""
     n, d, r = layout.n, layout.d, layout.r
 
     def energy_and_force(qt, ref):
@@ -192,7 +219,7 @@ def _solver(layout: Layout, fire: FireParams, r_max: float, skin: float, tol: tu
         x = L * s
         state = ref["state"].replace(x=x, orientation=ori)
         contacts, image = cell_contacts(state, L, ref["templates"], ref["params"], ref["cand"],
-                                        ref["contacts"].capacities, skin)
+                                        ref["contacts"].capacities, ref["skin"])
         scale = layout.scale(L, ref["r_mean"], x.dtype)
         ratio = L / ref["cell_ref"]
         vr = jnp.concatenate([jnp.full(n * d, ratio), jnp.ones(n * r, x.dtype),
@@ -207,7 +234,7 @@ def _solver(layout: Layout, fire: FireParams, r_max: float, skin: float, tol: tu
     def stale(st, ref):
         s, _, L, ori = geometry(st, ref)
         return moved(L * s, ori, L, ref["x_ref"], ref["ori_ref"], ref["cell_ref"], ref["radius"],
-                     r_max, skin) > skin
+                     ref["r_max"], ref["skin"]) > ref["skin"]
 
     @jax.jit
     def run(st, ref, steps):
@@ -224,7 +251,7 @@ def _solver(layout: Layout, fire: FireParams, r_max: float, skin: float, tol: tu
             st, ref = jax.lax.cond(go, rebuild, lambda a, b: (a, b), st, ref)
             # a rebuild that overflowed ends the call before its step (the host grows the buffer)
             st = jax.lax.cond(ref["contacts"].overflow, lambda a: a,
-                              lambda a: fire_step(a, energy_and_force, fire, ref), st)
+                              lambda a: fire_step(a, energy_and_force, _fire_of(fire, ref), ref), st)
             return st, ref, n_reb + go.astype(jnp.int32)
 
         st, ref, n_reb = jax.lax.while_loop(cond, body, (st, ref, jnp.zeros((), jnp.int32)))
@@ -234,15 +261,28 @@ def _solver(layout: Layout, fire: FireParams, r_max: float, skin: float, tol: tu
     def start(state, L, ref, caps):
         """The reference and FIRE state of a fresh build at (state, L) with buffers ``caps``."""
         contacts, image = cell_contacts(state, L, ref["templates"], ref["params"], ref["cand"],
-                                        caps, skin)
+                                        caps, ref["skin"])
         scale = layout.scale(L, ref["r_mean"], state.x.dtype)
         ref = {**ref, "state": state, "cell_ref": L, "ori_ref": state.orientation, "x_ref": state.x,
                "contacts": contacts, "image": image, "scale": scale}
         q = layout.pack(state.x / L, jnp.zeros((n,) if d == 2 else (n, 3), state.x.dtype),
                         jnp.zeros((), state.x.dtype))
-        return fire_init(q * scale, energy_and_force, fire, ref), ref
+        return fire_init(q * scale, energy_and_force, _fire_of(fire, ref), ref), ref
 
     return start, run
+
+
+def _check_cell(L: float, r_max: float, skin: float, n: int, d: int, when: str) -> None:
+    """ValueError when the cell is too small for one image per pair: two images of a grain are
+    L apart, so both can be within the pair reach 2 r_max + skin of a grain once L ≤ 2 ×
+    that reach, and the contact list (one image offset per pair) would miss a contact."""
+    reach = 2 * r_max + skin
+    if L <= 2 * reach:
+        need = int(math.ceil(n * (2.2 * reach / L) ** d))
+        raise ValueError(f"the periodic cell (side {L:.4g} at {when}) is not larger than 2 × the "
+                         f"pair reach 2 r_max + skin = {reach:.4g}: a pair could touch through two "
+                         f"periodic images; use more grains (about {need} or more for these "
+                         "shapes)")
 
 
 def random_start(templates, counts, setup: JamSetup, key):
@@ -295,13 +335,16 @@ def random_start(templates, counts, setup: JamSetup, key):
 
 
 def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = None,
-        progress=None) -> Jammed:
+        capacities: dem.Capacities | None = None, progress=None) -> Jammed:
     """A jammed packing of ``counts[t]`` grains of each template under ``setup.pressure``.
 
     ``key``: a `jax.random` key for the random start; ``init``: start from an earlier
     packing's state and cell instead (same grain count and template indices; e.g. to follow
     a packing as its shape changes). The result says whether it converged (`Jammed.converged`)
     within ``setup.max_steps``; `measures` gives φ, Z, the pressure and the stress.
+    ``capacities``: the contact buffers to start with (default: ``init``'s, or sized for the
+    start by `granjax.design.cell.first_capacities`); passing the previous packing's keeps a
+    loop over shapes on one compiled minimiser (a buffer that overflows still grows).
     ``progress``: called after every ``setup.chunk`` steps with a dict (steps, residual,
     cell, rebuilds).
     """
@@ -327,21 +370,22 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
     layout = Layout(n, d)
     fire = _fire_params(setup, templates, r_mean, d)
     r_max = float(np.max(np.asarray(templates.culling_radius)))
-    if (2 * r_max + skin) / L >= 0.5:
-        raise ValueError(f"the periodic cell (side {L:.4g}) is smaller than 2 × the pair reach "
-                         f"2 r_max + skin = {2 * r_max + skin:.4g}: use more grains")
-    start, run = _solver(layout, fire, r_max, skin, (setup.force_tol, setup.pressure_tol),
-                         setup.rotations)
+    _check_cell(L, r_max, skin, n, d, "the start")
+    start, run = _solver(layout, dataclasses.replace(fire, dt_max=1.0, dt_start=1.0, dt_min=0.0),
+                         (setup.force_tol, setup.pressure_tol), setup.rotations)
     cand = all_pairs(n)
     state = state.replace(x=jnp.asarray(np.mod(np.asarray(state.x) / L, 1.0) * L, dtype))
     Lj = jnp.asarray(L, dtype)
-    caps = (init.contacts.capacities if init is not None
+    if capacities is None:
+        capacities = init.contacts.capacities if init is not None else None
+    caps = (capacities if capacities is not None
             else first_capacities(state, Lj, templates, params, cand, skin))
     base = {"templates": templates, "params": params, "cand": cand,
             "radius": jnp.asarray(templates.culling_radius)[state.template],
             "r_mean": jnp.asarray(r_mean, dtype), "pressure": jnp.asarray(setup.pressure, dtype),
             "f_scale": jnp.asarray(_force_scale(setup, r_mean, d), dtype),
-            "free": layout.free(setup.rotations, dtype)}
+            "free": layout.free(setup.rotations, dtype), "dt": _fire_arrays(fire, dtype),
+            "skin": jnp.asarray(skin, dtype), "r_max": jnp.asarray(r_max, dtype)}
     st, ref = start(state, Lj, base, caps=caps)
     steps, rebuilds, growths = 0, 0, []
     res = np.full(3, np.inf)
@@ -368,6 +412,9 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
             st, ref = start(now, L_now, base, caps=caps)
             st = st._replace(v=v)  # (same scaled units: the reference is the current state)
             continue
+        _, _, ell_now = layout.unpack(st.q / ref["scale"])
+        _check_cell(float(ref["cell_ref"] * jnp.exp(ell_now)), r_max, skin, n, d,
+                    f"step {steps}")
         if progress is not None:
             progress({"steps": steps, "residual": res.tolist(), "rebuilds": rebuilds,
                       "cell": float(ref["cell_ref"])})
@@ -382,11 +429,11 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
     # the final contact list, at the final state
     caps = ref["contacts"].capacities
     contacts, image = _cell_contacts(state, jnp.asarray(L, dtype), templates, params, cand,
-                                     caps=caps, skin=skin)
+                                     caps, jnp.asarray(skin, dtype))
     if bool(contacts.overflow):
         caps = grown(caps, contacts.needs.to_host())
         contacts, image = _cell_contacts(state, jnp.asarray(L, dtype), templates, params, cand,
-                                         caps=caps, skin=skin)
+                                         caps, jnp.asarray(skin, dtype))
     residual = {"force": float(res[0]), "torque": float(res[1]) if setup.rotations else 0.0,
                 "pressure": float(res[2])}
     if not converged:

@@ -86,7 +86,8 @@ class OptResult:
     measures: dict
     method: str
     history: list = field(default_factory=list)
-    """[{"theta", "value", "measures", "evaluations", "wall_s"}] in the order made."""
+    """[{"theta", "value", "measures", "evaluations", "wall_s"}] in the order made; the
+    gradient method adds "gradient", that of the loss (−value for goal max) at θ."""
     evaluations: int = 0
     wall_time_s: float = 0.0
 
@@ -101,11 +102,13 @@ class _Tracker:
         self.history, self.t0 = [], time.perf_counter()
         self.best = None
 
-    def record(self, theta, measures):
+    def record(self, theta, measures, gradient=None):
         m = _scalar(measures)
         value = m[self.objective.measure]
         row = {"theta": np.asarray(theta, float).tolist(), "value": value, "measures": m,
                "evaluations": len(self.history) + 1, "wall_s": time.perf_counter() - self.t0}
+        if gradient is not None:
+            row["gradient"] = np.asarray(gradient, float).tolist()  # of the loss
         self.history.append(row)
         loss = float(self.objective.loss(value))
         if self.best is None or loss < self.best[0]:
@@ -134,7 +137,7 @@ def _gradient(objective, space, *, theta0, budget, learning_rate, tracker):
         if not np.all(np.isfinite(np.asarray(g))):
             raise FloatingPointError(f"the objective's gradient at θ = {np.asarray(theta).tolist()} "
                                      f"is not finite: {np.asarray(g).tolist()}")
-        tracker.record(theta, m)
+        tracker.record(theta, m, gradient=g)
         updates, state = opt.update(g, state, theta)
         theta = jnp.asarray(space.clip(optax.apply_updates(theta, updates)))
 

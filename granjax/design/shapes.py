@@ -9,6 +9,7 @@ not change with θ.
 
 * `ellipse` — aspect ratio A = b/a at a fixed area;
 * `rounded_polygon` — a regular polygon of fixed apothem with corners rounded by radius ρ;
+* `spheroid` — (3D) aspect ratio c/a of a spheroid at a fixed volume;
 * `latent` — a latent vector z of a trained VAE, decoded and contoured
   (`granjax.latent.LatentSpace.smooth_template`), checked to be physical;
 * `stack_templates` — several templates in one `GrainTemplates` (equal array shapes).
@@ -119,6 +120,75 @@ class rounded_polygon:
                                 grid_size=self.grid, density=self.density)
 
 
+class spheroid:
+    """Spheroids (3D) of aspect ratio A = c/a (c along the body z axis, a = b across it) at
+    the volume of a sphere of radius ``r_eq``: θ = A, prolate for A > 1, oblate for A < 1.
+
+    Φ is the signed distance to the meridian: for a body of revolution the distance of x to
+    the surface is the 2D distance of (ρ, z), ρ = |(x, y)|, to the meridian ellipse (semi-axes
+    a, c), here its inscribed ``n_vertices``-gon (`latent.contour`'s polygon distance; the
+    chords lie within a (1 − cos(π/n)) of the ellipse). Nodes: a Fibonacci lattice on the
+    unit sphere mapped onto the spheroid, weighted by the mapped area element a²c |u/(a, a, c)|
+    (4π/n). Volume 4/3 π a²c, principal moments m(a² + c²)/5, m(a² + c²)/5, 2 m a²/5."""
+
+    def __init__(self, *, r_eq: float = 0.5, n_nodes: int = 200, n_vertices: int = 192,
+                 spacing: float | None = None, min_aspect: float = 0.5, max_aspect: float = 2.0,
+                 density: float = 1.0):
+        if not r_eq > 0 or not 0 < min_aspect <= 1 <= max_aspect or n_nodes < 8:
+            raise ValueError(f"spheroid: need r_eq > 0, 0 < min_aspect <= 1 <= max_aspect, "
+                             f"n_nodes >= 8; got {r_eq}, {min_aspect}, {max_aspect}, {n_nodes}")
+        self.r_eq, self.min_aspect, self.max_aspect = float(r_eq), float(min_aspect), float(max_aspect)
+        r_max = max(r_eq * max_aspect ** (2 / 3), r_eq / math.sqrt(min_aspect))
+        self.spacing = r_eq / 6 if spacing is None else float(spacing)
+        self.grid = _grid_for(r_max, self.spacing)
+        self.n_nodes, self.n_vertices, self.density = n_nodes, n_vertices, density
+        from granjax.shape.templates import fibonacci_sphere
+
+        self.unit = fibonacci_sphere(n_nodes)
+
+    def axes(self, aspect):
+        a = self.r_eq * aspect ** (-1.0 / 3.0)
+        return a, aspect * a
+
+    def __call__(self, aspect):
+        from granjax.latent.contour import _signed_distance
+        from granjax.shape.templates import GrainTemplates
+
+        aspect = jnp.asarray(aspect)
+        if not isinstance(aspect, jax.core.Tracer):
+            if not self.min_aspect <= float(aspect) <= self.max_aspect:
+                raise ValueError(f"spheroid aspect ratio {float(aspect)} outside "
+                                 f"[{self.min_aspect}, {self.max_aspect}] (the grid holds that range)")
+        a, c = self.axes(aspect)
+        dtype = jnp.result_type(aspect, jnp.float32)
+        t = 2 * jnp.pi * jnp.arange(self.n_vertices) / self.n_vertices
+        meridian = jnp.stack([a * jnp.cos(t), c * jnp.sin(t)], 1)
+        h = jnp.asarray(self.spacing, dtype)
+        g = self.grid
+        ax = (jnp.arange(g) - (g - 1) / 2) * h
+        gx, gy, gz = jnp.meshgrid(ax, ax, ax, indexing="ij")
+        rho = jnp.sqrt(gx ** 2 + gy ** 2)  # grid constants: no gradient flows through ρ
+        phi = _signed_distance(meridian, jnp.stack([rho.ravel(), gz.ravel()], 1)).reshape(g, g, g)
+        semi = jnp.stack([a, a, c])
+        u = jnp.asarray(self.unit, dtype)
+        nodes = u * semi
+        w = a * a * c * jnp.linalg.norm(u / semi, axis=1) * (4 * jnp.pi / self.n_nodes)
+        vol = 4.0 / 3.0 * jnp.pi * a * a * c
+        mass = self.density * vol
+        inertia = mass / 5.0 * jnp.stack([a * a + c * c, a * a + c * c, 2 * a * a])
+        radius = jnp.maximum(a, c)
+        # culling radius: as in `polygon_template`, Φ 1-Lipschitz ⇒ the trilinear interpolant
+        # is < 0 only within h √3 / 2 of the surface
+        reach = radius + h * np.sqrt(3.0) / 2
+        one = lambda x: jnp.asarray(x)[None]
+        return GrainTemplates(
+            phi=phi[None], origin=one(jnp.stack([ax[0]] * 3)), spacing=one(h),
+            grid_shape=jnp.array([[g, g, g]], dtype=jnp.int32), nodes=nodes[None],
+            node_weight=w[None], node_mask=jnp.ones((1, self.n_nodes), bool), volume=one(vol),
+            mass=one(mass), inertia=inertia[None], radius=one(radius),
+            density=one(jnp.asarray(self.density, dtype)), reach=one(reach))
+
+
 class latent:
     """Grains decoded from a latent vector z of a trained VAE (`granjax.latent.LatentSpace`):
     θ = z (PCA-rotated latent coordinates). The contour topology is taken at ``z0`` and kept,
@@ -149,11 +219,11 @@ class latent:
     def __call__(self, z):
         z = jnp.asarray(z)
         img = self.space.decode(z)
-        if not isinstance(z, jax.core.Tracer):
+        if not isinstance(img, jax.core.Tracer):  # (the decoder's weights may be traced too)
             self._check(np.asarray(img), z)
         from granjax.latent.contour import smooth_template
 
         return smooth_template(img, topology=self.topology, **self.kw)
 
 
-__all__ = ["ellipse", "latent", "rounded_polygon", "stack_templates"]
+__all__ = ["ellipse", "latent", "rounded_polygon", "spheroid", "stack_templates"]

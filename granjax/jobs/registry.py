@@ -101,6 +101,11 @@ def _rca_packing_sweep() -> JobSpec:
     return RCA_PACKING_JOB
 
 
+def _shape_design() -> JobSpec:
+    from granjax.jobs.shape_design import SHAPE_DESIGN_JOB
+    return SHAPE_DESIGN_JOB
+
+
 def _ellipse_validation() -> JobSpec:
     from granjax.jobs.ellipse_validation import ELLIPSE_VALIDATION_JOB
     return ELLIPSE_VALIDATION_JOB
@@ -122,6 +127,8 @@ BUILTIN_JOBS: dict[str, BuiltinJob] = {
                                     _rca_packing_sweep),
     "ellipse_validation": BuiltinJob("φ and Z of frictionless ellipses vs aspect ratio (§5.5, fig 5.8)",
                                      _ellipse_validation),
+    "shape_design": BuiltinJob("the grain shape that optimises a jammed packing's φ or Z: gradient, GA, "
+                               "surrogate", _shape_design),
 }
 
 _REGISTRY: dict[str, JobSpec] = {}

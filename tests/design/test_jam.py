@@ -139,3 +139,41 @@ def test_bad_inputs_are_clear_errors(ellipses):
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(lambda a: I.DifferentiableJam(fam, [32], setup=setup, init=jammed)(a)["phi"])(
             jnp.asarray(a0))
+
+
+def test_implicit_gradient_wrt_a_latent_coordinate_matches_finite_differences():
+    """θ = the first PCA latent coordinate of a tiny VAE trained on ellipse images: decode →
+    contour (topology of z0) → template → jammed packing."""
+    from flax import nnx
+
+    from granjax.latent import LatentSpace, TrainConfig, VAE, VAEConfig, train
+
+    rng = np.random.default_rng(1)
+    sub = (np.arange(64 * 4) + 0.5) / 4 - 32.0
+    xg, yg = np.meshgrid(sub, -sub)
+    imgs = np.stack([((xg / 31.0) ** 2 + (yg / rng.uniform(14.0, 28.0)) ** 2 < 1.0)
+                     .reshape(64, 4, 64, 4).mean(axis=(1, 3)) for _ in range(64)]).astype(np.float32)
+    model = VAE(VAEConfig(widths=(4, 8, 8, 16, 16), hidden=32, latent_dim=4), rngs=nnx.Rngs(0))
+    train(model, imgs, config=TrainConfig(epochs=60, batch_size=16, learning_rate=1e-2, seed=0))
+    # float64 weights: the finite difference below needs φ to ~1e-10
+    nnx.update(model, jax.tree.map(lambda a: a.astype(jnp.float64), nnx.state(model)))
+    space = LatentSpace.fit_pca(model, imgs)
+    z0 = jnp.zeros(4)
+    fam = shapes.latent(space, z0, pixel_size=1 / 31, n_nodes=64, grid_size=80)
+    setup = design.JamSetup(pressure=P, force_tol=1e-10, pressure_tol=1e-10, max_steps=400_000,
+                            chunk=10_000)
+    jammed = design.jam(fam(z0), [16], setup=setup, key=jax.random.PRNGKey(3))
+    assert jammed.converged
+    g = np.asarray(I.implicit_vjp(jammed, fam, z0, {"phi": 1.0}))
+    assert g.shape == (4,) and np.all(np.isfinite(g))
+    e0 = jnp.zeros(4).at[0].set(1.0)
+    out = []
+    for s in (+1, -1):
+        jj = design.jam(fam(z0 + s * 1e-5 * e0), [16], setup=setup, init=jammed)
+        out.append(design.measures(jj)["phi"])
+    fd = (out[0] - out[1]) / 2e-5  # (ε: as for the ellipses)
+    assert g[0] == pytest.approx(fd, rel=0.05)
+    two = np.zeros((64, 64))
+    two[10:20, 10:20] = two[40:50, 40:50] = 1.0  # two separate grains in one image
+    with pytest.raises(ValueError, match="non-physical"):
+        fam._check(two, z0)
