@@ -96,6 +96,8 @@ def first_capacities(state, L, templates, params, cand, skin: float) -> Capaciti
     # growth recompiles the minimiser)
     cap = int(math.ceil(1.5 * sizing.first_pairs(int(needed), n, d,
                                                  sizing.dense_pairs(templates, state, skin))))
+    if d == 3:  # jammed spheroids have ~4.6 pairs per grain in reach (c/a = 1.2, skin 0.2 r̄)
+        cap = max(cap, 6 * n)
     margin = SOFT_MARGIN * params.smooth_eps
     n_blk, n_cov = (int(v) for v in jax.jit(count_culled, static_argnames=("smooth_margin",))(
         state, pairs, templates, smooth_margin=margin + skin, shift=L * image))

@@ -3,6 +3,8 @@ rattlers, the virial stress and pressure."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import jax
 import jax.numpy as jnp
@@ -10,12 +12,24 @@ import jax.numpy as jnp
 from granjax.design.jam import Jammed, Layout, enthalpy_terms, reference_aux, reference_q
 
 
+@functools.lru_cache(maxsize=16)
+def _terms_program(layout: Layout):
+    """The enthalpy's terms, compiled once per layout (not per call)."""
+    return jax.jit(lambda q, a: enthalpy_terms(q, a, layout))
+
+
+@functools.lru_cache(maxsize=16)
+def _stress_program(layout: Layout):
+    """The virial stress, compiled once per layout."""
+    return jax.jit(lambda q, a: virial_stress(q, a, layout))
+
+
 def contact_graph(jammed: Jammed):
     """(touching pairs [K, 2], rattler mask [N]): a pair touches where the node law carries
     force; rattlers are the grains with fewer than d + 1 contacts, removed iteratively."""
     aux = reference_aux(jammed)
     layout = Layout(jammed.n_grains, jammed.dim)
-    _, _, _, g, _ = jax.jit(lambda q, a: enthalpy_terms(q, a, layout))(reference_q(jammed), aux)
+    _, _, _, g, _ = _terms_program(layout)(reference_q(jammed), aux)
     touching = np.asarray(g.k_eff) > 0
     pairs = np.asarray(jammed.contacts.pairs)[touching]
     n, d = jammed.n_grains, jammed.dim
@@ -45,7 +59,7 @@ def measures(jammed: Jammed) -> dict:
     n, d = jammed.n_grains, jammed.dim
     L = float(jammed.cell)
     vol = float(np.sum(np.asarray(jammed.templates.volume)[np.asarray(jammed.state.template)]))
-    stress = np.asarray(jax.jit(lambda q, a: virial_stress(q, a, layout))(reference_q(jammed), aux))
+    stress = np.asarray(_stress_program(layout)(reference_q(jammed), aux))
     pairs, rattler = contact_graph(jammed)
     keep = ~rattler[pairs[:, 0]] & ~rattler[pairs[:, 1]]
     n_nr = int((~rattler).sum())
