@@ -3,7 +3,8 @@
 Public API: `State`, `Params` (`make_params`), `init_state`, `step` (`checked_step`,
 `check_contacts`: its contract kept on the host, `ContactOverflowError`), `run` (with its
 options `Rest`, `Checks`, `Capacities`, its outcome `RunInfo` / `RunStatus` and its
-`RunawayError`), `remove`,
+`RunawayError`), `run_batch` (B independent simulations in one program, sharded over the
+local devices; `BatchInfo`), `remove`,
 `contact_forces`, `kinetic_energy`, `grain_stress` / `average_stress` (Love–Weber, D7);
 contact lists `Contacts` / `BroadPhase`; walls under `granjax.dem.walls`; periodic
 boundaries with `make_params(..., period=..., origin=...)` (minimum image;
@@ -14,11 +15,13 @@ buffers), `broad` (jax-md candidates → pair list), `pairlist` (pruning and the
 rebuild, pure functions), `sizing` (buffer-size rules), `culling`
 (node and wall lists), `lookup` (level-set lookups), `narrow` (narrow and wall phases),
 `laws` (contact laws, restitution → damping), `integrate` (rotations, Verlet), `step` (one
-time step, forces), `run` (the driver), `guards` (the run's checks: inputs, overlaps,
+time step, forces), `run` (the driver), `batch` (the batched driver), `batching` (its
+padding, stacking and batch-aware branch), `guards` (the run's checks: inputs, overlaps,
 runaways, buffer bounds, overflows), `walls`, `periodic`, `stress`.
 """
 
 from granjax.dem import periodic, walls
+from granjax.dem.batch import BatchInfo, run_batch
 from granjax.dem.broad import BroadPhase
 from granjax.dem.contacts import Capacities, Contacts, Needs
 from granjax.dem.guards import Checks, ContactOverflowError, RunawayError, check_contacts
@@ -28,9 +31,9 @@ from granjax.dem.step import ContactForces, contact_forces, critical_dt, energy,
 from granjax.dem.stress import average_stress, grain_stress
 
 __all__ = [
-    "BroadPhase", "Capacities", "Checks", "ContactForces", "ContactOverflowError", "Contacts",
+    "BatchInfo", "BroadPhase", "Capacities", "Checks", "ContactForces", "ContactOverflowError", "Contacts",
     "Needs", "Params", "Rest", "RunInfo", "RunStatus", "RunawayError", "State",
     "average_stress", "check_contacts", "checked_step", "contact_forces", "critical_dt",
     "energy", "grain_stress", "init_state", "kinetic_energy", "make_params", "momentum",
-    "periodic", "refresh_forces", "remove", "run", "step", "unbalanced_force_ratio", "walls",
+    "periodic", "refresh_forces", "remove", "run", "run_batch", "step", "unbalanced_force_ratio", "walls",
 ]

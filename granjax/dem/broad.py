@@ -83,7 +83,8 @@ class BroadPhase:
     """
 
     def __init__(self, templates, *, skin: float, capacities: Capacities | None = None,
-                 domain=None, node_skin: float | None = None, verbose: bool = True):
+                 domain=None, node_skin: float | None = None, verbose: bool = True,
+                 cutoff_radius: float | None = None):
         if not skin > 0:
             raise ValueError(f"skin must be > 0, got {skin}")
         if node_skin is not None and not node_skin >= 0:
@@ -105,6 +106,8 @@ class BroadPhase:
         self._lip = {}  # Lipschitz bound of the lookup per contact margin (`lookup_lipschitz`)
         self.verbose = verbose
         self.r_max = float(np.max(np.asarray(templates.culling_radius)))
+        if cutoff_radius is not None:  # (a batch's members share one cutoff: `dem.batch`)
+            self.r_max = max(self.r_max, float(cutoff_radius))
         self.cutoff = 2 * self.r_max + self.skin
         self._fns = None
         self._nbrs = None
@@ -177,6 +180,7 @@ class BroadPhase:
         self._fns, self._update, cell_fns = neighbor_fns(tuple(float(b) for b in box), self.cutoff,
                                                          bool(jax.config.jax_enable_x64),
                                                          self.period)
+        self._cell_fns = cell_fns
         # Room for a dense packing from the start (a gas has few neighbours; growing the
         # list later costs a retrace of the compiled chunk that carries it): cells of side
         # `cutoff` hold up to φ·cutoff^d / V_min grains; the list holds ~½ N φ (cutoff/r̄)^d
@@ -239,6 +243,14 @@ class BroadPhase:
                                                                    output_type="ndarray"))
         occ = min(int(occupancy * CELL_MULTIPLIER + n * extra_capacity), n * (n - 1) // 2)
         occ = max(occ, int(math.ceil(dense)), 1)
+        return self._filled(cell_pos, cell_capacity, occ, cell_fns)
+
+    def _filled(self, cell_pos, cell_capacity: int, occ: int, cell_fns: dict):
+        """A jax-md list of the current cell box with the given cell and pair capacities,
+        filled at ``cell_pos`` by the jitted update (a skeleton whose reference positions
+        force a rebuild)."""
+        partition = jaxmd_modules.module("partition")
+        n = cell_pos.shape[0]
         if "cells" not in cell_fns:  # one cell-list function per box: equal pytrees
             cell_fns["cells"] = partition.cell_list(self._box, self.cutoff, CELL_MULTIPLIER)
         # (reference positions one cutoff away on every axis: < L/2 of any periodic side)
@@ -248,6 +260,27 @@ class BroadPhase:
             cell_list_capacity=cell_capacity, max_occupancy=occ, format=partition.OrderedSparse,
             cell_size=self.cutoff, cell_list_fn=cell_fns["cells"], update_fn=self._fns.update)
         return self._update(cell_pos, skeleton)
+
+    def list_signature(self) -> tuple:
+        """What a compiled program sees of the jax-md list and cell box (its static sizes and
+        functions, the box): lists of equal signatures stack into one batch (`dem.batch`)."""
+        nb = self._nbrs
+        return (nb.cell_list_capacity, nb.max_occupancy, nb.cell_size, nb.cell_list_fn,
+                nb.update_fn, tuple(np.asarray(self._lo).tolist()),
+                tuple(np.asarray(self._box).tolist()))
+
+    def list_sizes(self) -> tuple[int, int]:
+        """(cell capacity, pair capacity) of the jax-md list."""
+        return int(self._nbrs.cell_list_capacity), int(self._nbrs.max_occupancy)
+
+    def resize_list(self, x, cell_capacity: int, occupancy: int) -> None:
+        """Rebuild the jax-md list at positions ``x`` with the given cell and pair capacities
+        (a batch's common sizes); an overflow at those sizes is a RuntimeError."""
+        nb = self._filled(self.cell_pos(x), int(cell_capacity), int(occupancy), self._cell_fns)
+        if bool(nb.did_buffer_overflow):
+            raise RuntimeError(f"the jax-md list overflowed at cell capacity {cell_capacity}, "
+                               f"pair capacity {occupancy} (sizes taken from another member)")
+        self._nbrs = nb
 
     def jax_md_allocate(self, x, extra_capacity: int):
         """jax-md's own `allocate` of the current cell box at positions ``x`` (what

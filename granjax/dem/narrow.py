@@ -29,7 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from granjax.dem import laws
+from granjax.dem import batching, laws
 from granjax.dem import walls as walls_mod
 from granjax.dem.contacts import Contacts, PairGeometry, WallList
 from granjax.dem.culling import (SOFT_MARGIN, fresh_node_list, fresh_wall_list, frames,
@@ -107,14 +107,14 @@ def deepest_nodes(pen, good, seg, num_segments: int):
 
 
 def evaluate_once(pred, fn, *args):
-    """fn(*args), evaluated into buffers once: a `lax.cond` on ``pred`` (true at run time;
+    """fn(*args), evaluated into buffers once: a conditional on ``pred`` (true at run time;
     the other branch gives zeros). XLA on the CPU removes `optimization_barrier` before
     fusion and fuses cheap elementwise producers into each of their consumers, recomputing
-    them there; a conditional's branches are not fused into its users. Under `vmap` with a
-    batched ``pred`` the conditional becomes a select and this guarantee is lost (the
-    values are the same)."""
+    them there; a conditional's branches are not fused into its users. It is
+    `granjax.dem.batching.cond`, so it stays a conditional under `run_batch`'s `vmap`
+    (a plain `lax.cond` with a batched ``pred`` would become a select)."""
     shapes = jax.eval_shape(fn, *args)
-    return jax.lax.cond(pred, fn, lambda *a: jax.tree.map(
+    return batching.cond(pred, fn, lambda *a: jax.tree.map(
         lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes), *args)
 
 
@@ -130,7 +130,7 @@ def _node_list(state, contacts: Contacts, templates, params, margin, pshift, one
         lip = (0.0 if params.smooth else 1.0) if nl is None else nl.lip
         return fresh_node_list(state, contacts.pairs, templates, margin, pshift, skin, bcap,
                                ccap, cap, lip, one_sided)
-    return jax.lax.cond(
+    return batching.cond(
         node_list_stale(state, nl, templates),
         lambda old: fresh_node_list(state, contacts.pairs, templates, margin, pshift, old.skin,
                                     bcap, ccap, cap, old.lip, one_sided),
@@ -308,7 +308,7 @@ def wall_phase(state, templates, params, capacity: int, node_capacity: int | Non
         skin = 0.0 if lst is None else lst.skin
         lst = fresh_wall_list(state, templates, wl, margin, skin, capacity, cap)
     else:
-        lst = jax.lax.cond(wall_list_stale(state, lst, templates, wl),
+        lst = batching.cond(wall_list_stale(state, lst, templates, wl),
                            lambda old: fresh_wall_list(state, templates, wl, margin, old.skin,
                                                        capacity, cap),
                            lambda old: old, lst)

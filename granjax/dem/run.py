@@ -46,6 +46,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from granjax.dem import batching
 from granjax.dem.broad import BroadPhase
 from granjax.dem.contacts import Capacities, Contacts
 from granjax.dem.guards import (BufferBound, Checks, Guard, Runaway, RunawayError,
@@ -173,7 +174,7 @@ def chunk_steps(state, contacts, templates, params, limit, rebuild=None, guard=N
         s, c, nb, done, blocked, rebuilt, cf, f_c, rec = carry
         if rebuild is not None:
             want = c.stale & ~c.overflow & ~blocked & (done < limit)
-            c, nb, ok = jax.lax.cond(
+            c, nb, ok = batching.cond(
                 want, lambda a: device_rebuild(*a, rebuild[1], rebuild[2], radius,
                                                period=params.period),
                 lambda a: (a[1], a[2], jnp.ones((), bool)), (s, c, nb))
@@ -182,7 +183,7 @@ def chunk_steps(state, contacts, templates, params, limit, rebuild=None, guard=N
         go = ~(c.stale | c.overflow) & (done < limit)
         if guard is not None:
             go = go & ~rec.tripped
-        s1, c, cf, f_c = jax.lax.cond(go, advance, lambda sc: sc, (s, c, cf, f_c))
+        s1, c, cf, f_c = batching.cond(go, advance, lambda sc: sc, (s, c, cf, f_c))
         ke = kinetic_energy(s1, templates)
         done = done + go.astype(jnp.int32)
         if guard is not None:
@@ -199,7 +200,7 @@ def chunk_steps(state, contacts, templates, params, limit, rebuild=None, guard=N
     depth = None
     if guard is not None:
         shape = (cf.pairs.shape[0], 2)
-        depth = jax.lax.cond(guard.depth,
+        depth = batching.cond(guard.depth,
                              lambda a: centre_depth(a[0], a[1], a[2], templates),
                              lambda a: jnp.zeros(shape, state.x.dtype),
                              (state, cf.pairs, cf.shift))
