@@ -4,7 +4,8 @@ Run: ``granjax run configs/ellipse_validation.yaml`` (reduced, CPU) or
 ``configs/ellipse_validation_thesis.yaml`` (thesis size: 900 identical ellipses
 per packing, A = 1.0 … 0.2, 5 seeds). For each aspect ratio A the job packs
 identical frictionless ellipses of the same area by pluviation (§5.2) and
-measures φ (set-Voronoi) and Z in the RVE. Expected (thesis §5.5): φ
+measures φ (set-Voronoi) and Z in the RVE; the (A, seed) packings run in batches
+of ``batch_size`` (`granjax.packing.sweep.run_sweep`; results written after each). Expected (thesis §5.5): φ
 oscillates about 0.88 for A from 1 to 0.5 and decreases below 0.5;
 frictionless disks pack almost hexagonally with φ slightly below 0.9.
 
@@ -24,7 +25,7 @@ import numpy as np
 
 from granjax.io.config import ConfigError, param
 from granjax.jobs.registry import JobSpec
-from granjax.packing.pluviation import Pluviation, pluviate
+from granjax.packing.pluviation import Pluviation
 
 __all__ = ["ELLIPSE_VALIDATION_JOB", "EllipseValidationConfig", "ellipse_validation"]
 
@@ -42,6 +43,8 @@ class EllipseValidationConfig:
     setup: Pluviation = param(default_factory=lambda: Pluviation(mu=0.0), exclude=("dim",),
                               help="granjax.packing.Pluviation (2D; frictionless by default)")
     rve_diameter: float = param(50.0, gt=0, unit="m")
+    batch_size: int = param(0, ge=0, help="packings per batched engine run (0: as many as fit "
+                                          "the device's memory, at most 8 on a CPU)")
 
 
 def check(cfg: EllipseValidationConfig, source: str) -> None:
@@ -57,34 +60,37 @@ def check(cfg: EllipseValidationConfig, source: str) -> None:
 def ellipse_validation(cfg: EllipseValidationConfig, run, progress) -> dict[str, Any]:
     """Pack identical frictionless ellipses per aspect ratio and seed; φ(A) and Z(A) (fig 5.8)."""
     import granjax.shape as gs
+    from granjax.packing.sweep import SweepMember, batch_size_for, run_sweep
 
     if cfg.setup.mu != 0.0:
         progress(0, 1, f"note: mu = {cfg.setup.mu} (the thesis validation is frictionless)")
-    rows = dict(run.results().get("rows", {}))
+
+    before = run.results()
+    rows = dict(before.get("rows", {}))
     setup = dataclasses.replace(cfg.setup, dim=2)
-    total = len(cfg.aspect_ratios) * len(cfg.seeds)
-    done = 0
-    # Seeds outer: a whole φ(A) curve is done before the next seed starts, so an
-    # interrupted run (resumed with `granjax run --resume`) has usable curves.
     shapes = {A: gs.ellipse(float(np.sqrt(cfg.area / (np.pi * A))),
                             A * float(np.sqrt(cfg.area / (np.pi * A))), n_nodes=cfg.n_nodes)
               for A in cfg.aspect_ratios}
-    for seed in cfg.seeds:
-        for A in cfg.aspect_ratios:
-            tpl = shapes[A]
-            key = f"{A:.3f}/{seed}"
-            done += 1
-            if key in rows:
-                continue
-            pk = pluviate(tpl, [cfg.n_grains], seed=seed, setup=setup,
-                          progress=lambda i, _d=done, _A=A, _s=seed: progress(
-                              _d - 1, total, f"A={_A} seed {_s}: step {i['steps']}, KE {i['ke']:.3g}"))
+    # Seeds outer: a whole φ(A) curve is done before the next seed starts, so an
+    # interrupted run (resumed with `granjax run --resume`) has usable curves.
+    members = [SweepMember(key=f"{A:.3f}/{seed}", templates=shapes[A], counts=[cfg.n_grains],
+                           seed=seed) for seed in cfg.seeds for A in cfg.aspect_ratios]
+    pending = [m for m in members if m.key not in rows]
+    batch = int(before.get("batch_size") or cfg.batch_size or
+                (batch_size_for(pending, 2) if pending else 1))
+    aspect = {f"{A:.3f}/{seed}": A for seed in cfg.seeds for A in cfg.aspect_ratios}
+
+    def record(batch_members, packings):
+        for mem, pk in zip(batch_members, packings):
             m = pk.measure(rve_diameter=cfg.rve_diameter)
-            rows[key] = {**m, "A": A, "seed": seed, "steps": pk.steps,
-                         "reached_rest": pk.reached_rest, "status": "at_rest" if pk.reached_rest
-                         else "not_at_rest", "wall_s": pk.wall_time_s}
-            run.write_results({"rows": rows})
-            progress(done, total, f"A={A} seed {seed}: φ={m['phi']:.3f}, Z={m['Z']:.2f}")
+            rows[mem.key] = {**m, "A": aspect[mem.key], "seed": mem.seed, "steps": pk.steps,
+                             "reached_rest": pk.reached_rest,
+                             "status": "at_rest" if pk.reached_rest else "not_at_rest",
+                             "wall_s": pk.wall_time_s, "batch": len(batch_members)}
+        run.write_results({"rows": rows, "batch_size": batch})  # resumable after every batch
+
+    run_sweep(members, setup, batch_size=batch, done=set(rows), on_batch=record,
+              progress=progress)
     table = []
     for A in cfg.aspect_ratios:
         sel = [rows[f"{A:.3f}/{s}"] for s in cfg.seeds]

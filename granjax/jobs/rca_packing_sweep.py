@@ -10,17 +10,21 @@ successful clones of that target (fewer, down to ``min_shapes``, where the
 GA produced fewer; points below that are skipped: white cells of fig 5.5)
 are scaled to area ``area`` (6 m², Table 5.1) and made templates
 (`granjax.shape.from_outline`); ``grains_per_shape`` grains of each rain into
-the box (`granjax.packing.pluviate`, §5.2) for every seed, and φ
-(set-Voronoi) and Z are measured in the RVE.
+the box (pluviation, §5.2) for every seed, and φ (set-Voronoi) and Z are
+measured in the RVE. The (point, seed) packings run in batches of
+``batch_size`` (`granjax.packing.sweep.run_sweep`, one batched engine run per
+batch; 0: sized to the device's memory, `batch_size_for`).
 
 Writes: results.json (one row per point and seed: φ, Z, steps, rest flag,
-wall time; per point mean and std over seeds), ``maps.npz`` (``R``, ``C``,
+wall time of its batch; per point mean and std over seeds; ``batch_size``), ``maps.npz`` (``R``, ``C``,
 ``A`` axes and ``phi`` / ``Z`` means [nR, nC, nA], NaN where not packed),
 ``plots/phi_Z_maps.png`` (fig 5.5a layout, `granjax.viz.plot_phi_z_maps`: top
 row φ, bottom row Z, one column per convexity C that holds packed points, A rows
 × R columns cropped to the packed points, each cell's mean over seeds written in
-it). Resumable: ``granjax run --resume RUN``
-skips the (point, seed) packings already in results.json.
+it). Results are written after every batch; ``granjax run --resume RUN``
+skips the (point, seed) packings already in results.json and cuts the batches
+as the first run did (the recorded ``batch_size``), so it gets the numbers an
+uninterrupted run gets.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import numpy as np
 
 from granjax.io.config import ConfigError, param
 from granjax.jobs.registry import JobSpec
+from granjax.jobs.runner import fault_point
 from granjax.packing.pluviation import Pluviation
 
 __all__ = ["RCAPackingConfig", "RCA_PACKING_JOB", "point_templates", "rca_packing_sweep"]
@@ -57,6 +62,8 @@ class RCAPackingConfig:
     setup: Pluviation = param(default_factory=Pluviation, exclude=("dim",),
                               help="granjax.packing.Pluviation (2D)")
     rve_diameter: float = param(50.0, gt=0, unit="m", help="RVE circle diameter (§5.2)")
+    batch_size: int = param(0, ge=0, help="packings per batched engine run (0: as many as fit "
+                                          "the device's memory, at most 8 on a CPU)")
 
 
 def check(cfg: RCAPackingConfig, source: str) -> None:
@@ -100,7 +107,7 @@ def _points(cfg, lib):
 def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     """Pack grains cloned at each (R, C, A) point; φ and Z maps (fig 5.5)."""
     from granjax.cloning import ShapeLibrary
-    from granjax.packing import pluviate
+    from granjax.packing.sweep import SweepMember, batch_size_for, run_sweep
     from granjax.viz import plot_phi_z_maps
 
     lib = ShapeLibrary.load(cfg.library)
@@ -110,26 +117,39 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
     if cfg.max_points:
         usable = dict(list(usable.items())[:cfg.max_points])
     setup = dataclasses.replace(cfg.setup, dim=2)
-    rows = list(run.results().get("rows", []))
+    before = run.results()
+    rows = list(before.get("rows", []))
     done = {(tuple(r["point"]), r["seed"]) for r in rows}
-    total, k = len(usable) * len(cfg.seeds), 0
-    t0 = time.perf_counter()
-    for point, members in usable.items():
-        tpl = None
-        for seed in cfg.seeds:
-            k += 1
-            if (point, seed) in done:
-                continue
-            if tpl is None:
-                tpl = point_templates(lib.outlines[members], area=cfg.area, n_nodes=cfg.n_nodes,
-                                      density=cfg.density)
-            pk = pluviate(tpl, [cfg.grains_per_shape] * len(members), seed=seed, setup=setup)
+    templates = {}
+
+    def tpl(point):
+        if point not in templates:
+            templates[point] = point_templates(lib.outlines[usable[point]], area=cfg.area,
+                                               n_nodes=cfg.n_nodes, density=cfg.density)
+        return templates[point]
+
+    members = [SweepMember(key=(point, seed), templates=None,
+                           counts=[cfg.grains_per_shape] * len(ids), seed=seed)
+               for point, ids in usable.items() for seed in cfg.seeds]
+    pending = [m for m in members if m.key not in done]
+    for m in pending:
+        m.templates = tpl(m.key[0])
+    batch = int(before.get("batch_size") or cfg.batch_size or
+                (batch_size_for(pending, 2) if pending else 1))
+
+    def record(batch_members, packings):
+        for mem, pk in zip(batch_members, packings):
             m = pk.measure(rve_diameter=cfg.rve_diameter)
-            rows.append({"point": list(point), "seed": seed, "phi": m["phi"], "Z": m["Z"],
-                         "n_rve": m["n_rve"], "n_shapes": len(members), "steps": pk.steps,
-                         "reached_rest": pk.reached_rest, "wall_s": pk.wall_time_s})
-            run.write_results({"rows": rows})  # resumable after every packing
-            progress(k, total, f"{point} seed {seed}: φ {m['phi']:.3f}, Z {m['Z']:.2f}")
+            rows.append({"point": list(mem.key[0]), "seed": mem.seed, "phi": m["phi"],
+                         "Z": m["Z"], "n_rve": m["n_rve"], "n_shapes": len(mem.counts),
+                         "steps": pk.steps, "reached_rest": pk.reached_rest,
+                         "wall_s": pk.wall_time_s, "batch": len(batch_members)})
+        run.write_results({"rows": rows, "batch_size": batch})  # resumable after every batch
+        fault_point("batch_done")
+
+    t0 = time.perf_counter()
+    run_sweep(members, setup, batch_size=batch, done=done, on_batch=record,
+              progress=lambda k, n, msg: progress(k, n, msg))
     run.add_timing("packing_s", time.perf_counter() - t0)
     Rs, Cs, As = (np.unique(np.round(lib.target[:, d], 6)) for d in range(3))
     phi = np.full((len(Rs), len(Cs), len(As)), np.nan)
@@ -140,7 +160,9 @@ def rca_packing_sweep(cfg: RCAPackingConfig, run, progress) -> dict[str, Any]:
         if not sel:
             continue
         i, j, kk = (int(np.argmin(np.abs(ax - v))) for ax, v in zip((Rs, Cs, As), point))
-        ph, zz = np.array([r["phi"] for r in sel]), np.array([r["Z"] for r in sel])
+        # (NaN, an RVE without a closed cell, is read back from results.json as None)
+        ph, zz = (np.array([np.nan if r[k] is None else r[k] for r in sel], float)
+                  for k in ("phi", "Z"))
         phi[i, j, kk], z[i, j, kk] = ph.mean(), zz.mean()
         summary.append({"point": list(point), "phi_mean": float(ph.mean()), "phi_std": float(ph.std()),
                         "Z_mean": float(zz.mean()), "Z_std": float(zz.std()), "n_seeds": len(sel)})

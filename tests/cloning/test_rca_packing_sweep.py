@@ -83,3 +83,47 @@ def test_packing_sweep_needs_a_library(tmp_path):
                                     "library": str(tmp_path / "missing.npz")}))
     with pytest.raises(ConfigError, match="library"):
         run_config(path, out=tmp_path / "runs", progress=False)
+
+
+def test_batched_sweep_cut_after_a_batch_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    """4 packings (2 points x 2 seeds) in batches of 2; a run interrupted right after its first
+    batch is written, then resumed, equals the uninterrupted run (every number but timings)."""
+    from granjax.jobs.runner import FAULT_ENV, reset_faults
+
+    outlines = np.stack([_ellipse(11.0, 8.8), _ellipse(10.5, 8.4), _ellipse(14.0, 7.0),
+                         _ellipse(13.0, 7.5)])
+    target = np.array([[1.0, 1.0, 0.8]] * 2 + [[1.0, 1.0, 0.5]] * 2)
+    lib = ShapeLibrary(outlines=outlines, control_points=outlines[:, ::62], target=target,
+                       achieved=target, cost=np.zeros(4), generations=np.ones(4, int),
+                       success=np.ones(4, bool), seed=np.arange(4), wall_time_s=np.zeros(4),
+                       provenance={})
+    lib_path = lib.save(tmp_path / "lib.npz")
+    cfg = {"job": "rca_packing_sweep", "library": str(lib_path), "shapes_per_packing": 2,
+           "min_shapes": 2, "grains_per_shape": 6, "seeds": [0, 1], "n_nodes": 32,
+           "rve_diameter": 8.0, "batch_size": 2,
+           "setup": {"per_row": 3, "spacing": 4.5, "box_width": 14.0, "box_height": None,
+                     "speed": 1.0, "k_n": 1.0e8, "max_steps": 1500, "checkpoint_every": 1500,
+                     "chunk": 100}}
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    reset_faults()
+    ref = run_config(path, out=tmp_path / "runs", name="ref", progress=False)
+    monkeypatch.setenv(FAULT_ENV, "batch_done@1:interrupt")
+    reset_faults()
+    with pytest.raises(KeyboardInterrupt) as cut:
+        run_config(path, out=tmp_path / "runs", name="cut", progress=False)
+    folder = cut.value.run_folder.path
+    partial = json.loads((folder / "results.json").read_text())
+    assert len(partial["rows"]) == 2 and partial["batch_size"] == 2  # the first batch, kept
+    monkeypatch.delenv(FAULT_ENV)
+    reset_faults()
+    run_config(resume=folder, out=tmp_path / "runs", progress=False)
+    a = json.loads((ref.path / "results.json").read_text())
+    b = json.loads((folder / "results.json").read_text())
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    assert len(a["rows"]) == 4 and all(r["batch"] == 2 for r in a["rows"])
+    # the same batches ran (the recorded batch size), so the same numbers, bit for bit
+    assert strip(b["rows"]) == strip(a["rows"])
+    assert a["points"] == b["points"]
+    # the packings are real: 12 grains fallen for 1,500 steps touch (finite Z in the RVE)
+    assert all(r["steps"] <= 1500 and r["Z"] is not None and r["Z"] > 0 for r in a["rows"])
