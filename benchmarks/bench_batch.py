@@ -7,11 +7,13 @@ seed (`packing.gas_state` of a Table 5.1 pluviation box), falling under gravity 
 ``--steps`` steps (no rest detection, chunk 200). For each B of ``--batches``:
 
 * separate: every member through `dem.run`, one after another — a cold pass (it compiles
-  the programs its buffer sizes need) then a warm pass, timed;
-* batched: `run_batch` of the B members, cold then warm.
+  the programs its buffer sizes need);
+* batched: `run_batch` of the B members, a cold pass;
+* then ``--repeat`` warm passes of each, alternated; the minimum of each is kept.
 
-compile ≈ cold − warm; the ratio batched / separate is of the warm passes (same process,
-same members). ``bytes_per_member``: `BatchInfo.bytes_per_member`.
+compile ≈ cold − warm; the ratio batched / separate is of the warm minima (same process,
+same members). ``bytes_per_member``: `BatchInfo.bytes_per_member`. ``--node-skin``: the
+batch's node-list margin (the separate runs keep their default).
 
     python -m benchmarks.bench_batch                       # 2D, B = 1 4 16, N = 200
     python -m benchmarks.bench_batch --dim 3 --batches 1 4
@@ -58,10 +60,13 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
-    ap.add_argument("--quick", action="store_true", help="N = 30, B = 1 2, 100 steps")
+    ap.add_argument("--repeat", type=int, default=3, help="warm passes of each, alternated")
+    ap.add_argument("--node-skin", type=float, default=None,
+                    help="run_batch's node_skin, m (default: each member's BroadPhase rule)")
+    ap.add_argument("--quick", action="store_true", help="N = 30, B = 1 2, 100 steps, 1 repeat")
     args = ap.parse_args(argv)
     if args.quick:
-        args.n, args.batches, args.steps = 30, [1, 2], 100
+        args.n, args.batches, args.steps, args.repeat = 30, [1, 2], 100, 1
     common.set_precision(args.dtype)
     common.print_header("bench_batch", dim=args.dim, n=args.n, steps=args.steps,
                         dtype=args.dtype)
@@ -78,15 +83,21 @@ def main(argv=None):
                 dem.run(s, t, p, verbose=False, **kw)
 
         def batched():
-            return run_batch([m[0] for m in ms], [m[1] for m in ms], [m[2] for m in ms], **kw)
+            return run_batch([m[0] for m in ms], [m[1] for m in ms], [m[2] for m in ms],
+                             node_skin=args.node_skin, **kw)
 
         t0 = time.perf_counter(); separate(); sep_cold = time.perf_counter() - t0
-        t0 = time.perf_counter(); separate(); sep_warm = time.perf_counter() - t0
         t0 = time.perf_counter(); batched(); bat_cold = time.perf_counter() - t0
-        t0 = time.perf_counter(); _, info = batched(); bat_warm = time.perf_counter() - t0
+        sep_runs, bat_runs = [], []
+        for _ in range(args.repeat):  # alternated, the minimum of each kept (a loaded host)
+            t0 = time.perf_counter(); separate(); sep_runs.append(time.perf_counter() - t0)
+            t0 = time.perf_counter(); _, info = batched(); bat_runs.append(time.perf_counter() - t0)
+        sep_warm, bat_warm = min(sep_runs), min(bat_runs)
         work = B * args.n * args.steps
         rec = dict(dim=args.dim, n=args.n, batch=B, steps=args.steps, dtype=args.dtype,
+                   node_skin=args.node_skin,
                    separate_cold_s=sep_cold, separate_warm_s=sep_warm,
+                   separate_warm_runs_s=sep_runs, batched_warm_runs_s=bat_runs,
                    separate_compile_s=max(sep_cold - sep_warm, 0.0),
                    batched_cold_s=bat_cold, batched_warm_s=bat_warm,
                    batched_compile_s=max(bat_cold - bat_warm, 0.0),

@@ -126,10 +126,11 @@ class BatchBroadPhase:
     and buffer capacities (`harmonize`)."""
 
     def __init__(self, templates: list, *, skin: float, domain, capacities=None,
-                 verbose: bool = False):
+                 node_skin: float | None = None, verbose: bool = False):
         r_cut = max(float(np.max(np.asarray(t.culling_radius))) for t in templates)
         self.members = [BroadPhase(t, skin=skin, capacities=capacities, domain=domain,
-                                   cutoff_radius=r_cut, verbose=verbose) for t in templates]
+                                   cutoff_radius=r_cut, node_skin=node_skin, verbose=verbose)
+                        for t in templates]
         self.cutoff = self.members[0].cutoff
         self.reallocations = []
 
@@ -201,7 +202,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
               rest: Rest | None = Rest(), max_steps: int = 10**6, chunk: int = 500,
               skin: float | None = None, capacities: Capacities | None = None,
               checks: Checks = Checks(), devices=None, domain=None, progress=None,
-              verbose: bool = False):
+              node_skin: float | None = None, verbose: bool = False):
     """Run B independent simulations as one batch; returns ([B] states, BatchInfo).
 
     Args:
@@ -217,6 +218,10 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
       domain: (lo, hi) a box holding every member's grains (default: the union of the
         members' walls' enclosed domains and grain extents); the common cell box.
       progress: called after each chunk with a dict (chunk, steps [B], done members).
+      node_skin: the node lists' extra culling margin, m (default: each member's
+        `BroadPhase` rule, as its own `run`).
+        A node list that any member needs rebuilt is rebuilt for all (the vmap's lanes), so a
+        batch gains from a larger one than a single run (benchmarks/bench_batch.py).
 
     Returns the states unpadded (each member's own N) in input order; each member's
     `RunInfo.forces` holds the contact forces of its last step at the returned positions
@@ -272,7 +277,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
     tpl += [tpl[0]] * (n_total - B)
     prm += [prm[0]] * (n_total - B)
     bbp = BatchBroadPhase(tpl, skin=skin, domain=(lo, hi), capacities=capacities,
-                          verbose=verbose)
+                          node_skin=node_skin, verbose=verbose)
     contacts = [bbp.build(b, states[b], prm[b]) for b in range(n_total)]
     contacts = bbp.harmonize(states, prm, contacts)
 

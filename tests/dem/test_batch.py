@@ -123,6 +123,14 @@ def test_members_rest_on_their_own_and_errors_name_the_member():
     bad = states[1].replace(x=states[1].x.at[1].set(states[1].x[0]))
     with pytest.raises(ValueError, match="batch member 1"):
         run_batch([states[0], bad], tpls, prms, n_steps=10, rest=None)
+    nan = states[1].replace(v=states[1].v.at[2, 0].set(np.nan))
+    with pytest.raises(ValueError, match="batch member 1: .*grain 2"):
+        run_batch([states[0], nan], tpls, prms, n_steps=10, rest=None)
+    # a runaway inside the run (grain 3 of member 1 shot at 1e4 m/s: it would cross its own
+    # radius in a step, beyond Checks.max_move) is reported for that member and grain
+    fast = states[1].replace(v=states[1].v.at[3].set(np.array([0.0, -1e4])))
+    with pytest.raises(dem.RunawayError, match="batch member 1: runaway in step 1: grain 3"):
+        run_batch([states[0], fast], tpls, prms, n_steps=10, rest=None, skin=SKIN)
     with pytest.raises(ValueError, match="static options differ"):
         run_batch(states, tpls, [prms[0], prms[1].replace(law="point")], n_steps=10)
 
