@@ -190,11 +190,13 @@ def _sobol(n, dim, seed):
     return qmc.Sobol(dim, scramble=True, seed=seed).random(n)
 
 
-def fit_gp(x, y, *, noise: float = 1e-6, steps: int = 300):
+def fit_gp(x, y, *, noise: float = 1e-6, steps: int = 300, y_var=None):
     """A Gaussian process (tinygp, RBF kernel with one length scale per coordinate) fitted to
     points x [n, k] in the unit box and values y [n] by maximising the marginal likelihood over
-    (amplitude, length scales, noise, mean) with ``steps`` Adam steps. Returns a jitted
-    predict(xs [m, k]) -> (mean [m], std [m]), differentiable in xs."""
+    (amplitude, length scales, noise, mean) with ``steps`` Adam steps. ``y_var`` [n]: a known
+    variance of each value (e.g. the squared standard error of a mean over seeds), added to
+    the learned noise. Returns a jitted predict(xs [m, k]) -> (mean [m], std [m]) of the
+    latent function, differentiable in xs."""
     import optax
     import tinygp
 
@@ -202,6 +204,7 @@ def fit_gp(x, y, *, noise: float = 1e-6, steps: int = 300):
     y = jnp.asarray(y, jnp.float64)
     ym, ys = float(jnp.mean(y)), float(jnp.std(y)) or 1.0
     yn = (y - ym) / ys
+    known = 0.0 if y_var is None else jnp.asarray(y_var, jnp.float64) / ys**2
 
     def kernel(p):
         # one length scale per coordinate (ARD): the inputs scaled, an isotropic RBF on them
@@ -209,7 +212,8 @@ def fit_gp(x, y, *, noise: float = 1e-6, steps: int = 300):
             jnp.exp(-p["log_scale"]), tinygp.kernels.ExpSquared())
 
     def nll(p):
-        gp = tinygp.GaussianProcess(kernel(p), x, diag=jnp.exp(p["log_noise"]) + noise, mean=p["mean"])
+        gp = tinygp.GaussianProcess(kernel(p), x, diag=jnp.exp(p["log_noise"]) + noise + known,
+                                    mean=p["mean"])
         return -gp.log_probability(yn)
 
     p0 = {"log_amp": jnp.zeros(()), "log_scale": jnp.full((x.shape[1],), math.log(0.3)),
@@ -228,7 +232,8 @@ def fit_gp(x, y, *, noise: float = 1e-6, steps: int = 300):
 
     p = fit(p0)
     k = kernel(p)
-    chol = jnp.linalg.cholesky(k(x, x) + (jnp.exp(p["log_noise"]) + noise) * jnp.eye(x.shape[0]))
+    diag = (jnp.exp(p["log_noise"]) + noise + known) * jnp.ones(x.shape[0])
+    chol = jnp.linalg.cholesky(k(x, x) + jnp.diag(diag))
     alpha = jax.scipy.linalg.cho_solve((chol, True), yn - p["mean"])
     amp = jnp.exp(p["log_amp"])
 

@@ -1,0 +1,90 @@
+"""The pluviation surrogate (`granjax.design.surrogate`, SPEC O3): E[φ], E[Z] over shape
+parameters by a Gaussian process fitted to seed means, its uncertainty and its gradient."""
+
+import math
+
+import numpy as np
+import pytest
+import jax
+
+import granjax.shape as gs
+from granjax.design.surrogate import PackingSurrogate, PluviationSamples, sample_pluviations
+from granjax.packing import Pluviation
+
+
+def _synthetic(n=12, seeds=4, noise=0.004, seed=0):
+    """φ(A) = 0.84 + 0.04 sin(2πA), seeds scattered by N(0, noise): a known expectation."""
+    rng = np.random.default_rng(seed)
+    theta = np.linspace(0.2, 1.0, n)[:, None]
+    truth = lambda a: 0.84 + 0.04 * np.sin(2 * np.pi * a)
+    phi = truth(theta) + noise * rng.standard_normal((n, seeds))
+    z = 4.0 - theta + 0.05 * rng.standard_normal((n, seeds))
+    return PluviationSamples(theta=theta, seeds=list(range(seeds)), values={"phi": phi, "Z": z},
+                             reached_rest=np.ones((n, seeds), bool),
+                             steps=np.zeros((n, seeds), int)), truth
+
+
+def test_surrogate_recovers_a_known_expectation_with_honest_uncertainty():
+    samples, truth = _synthetic()
+    sur = PackingSurrogate(samples, [0.2], [1.0])
+    held = np.linspace(0.25, 0.95, 15)  # between and at the training points
+    mean = np.array([float(sur(a)["phi"][0]) for a in held])
+    std = np.array([float(sur(a)["phi"][1]) for a in held])
+    # 12 means of 4 seeds, each with a standard error of 0.004 / 2 = 0.002: the GP's mean
+    # follows the sine (amplitude 0.04) to within 4 standard errors
+    assert np.max(np.abs(mean - truth(held))) < 0.008
+    # its uncertainty is of the order of the means' standard errors (not 0, not the prior)
+    assert np.all(std > 2e-4) and np.all(std < 0.006)
+    # and grows outside the sampled box's interior: extrapolation is less certain
+    far = float(sur(1.3)["phi"][1])
+    assert far > 2 * np.median(std)
+    # the second measure has its own model: Z = 4 - A
+    assert float(sur(0.6)["Z"][0]) == pytest.approx(3.4, abs=0.05)
+
+
+def test_surrogate_gradient_equals_finite_differences():
+    samples, _ = _synthetic()
+    sur = PackingSurrogate(samples, [0.2], [1.0])
+    g = float(jax.grad(lambda a: sur.expected(a, "phi"))(0.55))
+    h = 1e-5
+    fd = (float(sur.expected(0.55 + h)) - float(sur.expected(0.55 - h))) / (2 * h)
+    # the GP mean is smooth (RBF): central differences at h = 1e-5 agree to ~h² · f''' ≈ 1e-9
+    assert g == pytest.approx(fd, rel=1e-6, abs=1e-9)
+    # d/dA of 0.04 sin(2πA) at 0.55 is 0.08π cos(1.1π) ≈ -0.239; the model's slope is close
+    assert g == pytest.approx(0.08 * math.pi * math.cos(2 * math.pi * 0.55), abs=0.06)
+
+
+def test_surrogate_needs_finite_values():
+    samples, _ = _synthetic(n=3)
+    samples.values["phi"][:] = np.nan
+    with pytest.raises(ValueError, match="finite phi"):
+        PackingSurrogate(samples, [0.2], [1.0])
+    with pytest.raises(ValueError, match="upper"):
+        PackingSurrogate(_synthetic()[0], [1.0], [0.2])
+
+
+def test_sampled_pluviations_feed_the_surrogate():
+    """Real pluviations (3 aspect ratios × 2 seeds, 12 ellipses each, one batch; disks are left out: a pile of frictional disks keeps rocking past max_steps) → a Z model."""
+    setup = Pluviation(box_height=None, box_width=9.0, per_row=4, spacing=2.2, speed=0.5,
+                       k_n=1.0e8, local_damping=0.3, max_steps=6000, checkpoint_every=6000,
+                       chunk=500, skin=0.25)
+
+    def family(aspect):
+        a = math.sqrt(1.5 / (math.pi * aspect))  # area 1.5 m²
+        return gs.ellipse(a, aspect * a, n_nodes=32)
+
+    samples = sample_pluviations(family, [[0.5], [0.65], [0.8]], [0, 1], counts=[12],
+                                 setup=setup, batch_size=6, rve_diameter=6.0)
+    z = samples.values["Z"]
+    assert z.shape == (3, 2) and np.isfinite(z).all()
+    # each packing either came to rest or ran to max_steps (a rocking grain); both recorded
+    assert np.all(samples.reached_rest | (samples.steps == setup.max_steps))
+    assert samples.reached_rest.sum() >= 4
+    # a resting 2D pile of frictional grains: 2 < Z < 6 (isostatic frictional 3, frictionless 4)
+    assert np.all((z > 2.0) & (z < 6.0))
+    sur = PackingSurrogate(samples, [0.5], [0.8], measures=("Z",))
+    mean, sem2 = samples.mean_and_sem("Z")
+    for i, a in enumerate((0.5, 0.65, 0.8)):
+        m, s = sur(a)["Z"]
+        # at a sampled shape the model's mean lies within the seeds' spread (+ its own std)
+        assert abs(float(m) - mean[i]) <= 3 * math.sqrt(sem2[i]) + 3 * float(s) + 1e-6
