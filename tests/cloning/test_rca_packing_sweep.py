@@ -85,9 +85,14 @@ def test_packing_sweep_needs_a_library(tmp_path):
         run_config(path, out=tmp_path / "runs", progress=False)
 
 
-def test_batched_sweep_cut_after_a_batch_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
-    """4 packings (2 points x 2 seeds) in batches of 2; a run interrupted right after its first
-    batch is written, then resumed, equals the uninterrupted run (every number but timings)."""
+def test_batched_sweep_killed_after_a_batch_resumes_to_the_uninterrupted_result(tmp_path):
+    """4 packings (2 points x 2 seeds) in batches of 2; a `granjax run` process SIGKILLed right
+    after its first batch's results are written, then resumed, equals the uninterrupted run
+    (every number but timings)."""
+    import os
+    import subprocess
+    import sys
+
     from granjax.jobs.runner import FAULT_ENV, reset_faults
 
     outlines = np.stack([_ellipse(11.0, 8.8), _ellipse(10.5, 8.4), _ellipse(14.0, 7.0),
@@ -108,14 +113,16 @@ def test_batched_sweep_cut_after_a_batch_resumes_to_the_uninterrupted_result(tmp
     path.write_text(yaml.safe_dump(cfg))
     reset_faults()
     ref = run_config(path, out=tmp_path / "runs", name="ref", progress=False)
-    monkeypatch.setenv(FAULT_ENV, "batch_done@1:interrupt")
-    reset_faults()
-    with pytest.raises(KeyboardInterrupt) as cut:
-        run_config(path, out=tmp_path / "runs", name="cut", progress=False)
-    folder = cut.value.run_folder.path
+    # the killed run: a child process in float64 like this session, killed by SIGKILL at the
+    # fault point right after the first batch's results.json is written
+    env = {**os.environ, "JAX_ENABLE_X64": "1", FAULT_ENV: "batch_done@1:sigkill"}
+    child = subprocess.run([sys.executable, "-m", "granjax.cli", "run", str(path), "--out",
+                            str(tmp_path / "runs"), "--name", "cut", "--quiet"], env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert child.returncode == -9, child.stderr[-2000:]
+    folder = tmp_path / "runs" / "cut"
     partial = json.loads((folder / "results.json").read_text())
     assert len(partial["rows"]) == 2 and partial["batch_size"] == 2  # the first batch, kept
-    monkeypatch.delenv(FAULT_ENV)
     reset_faults()
     run_config(resume=folder, out=tmp_path / "runs", progress=False)
     a = json.loads((ref.path / "results.json").read_text())
