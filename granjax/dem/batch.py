@@ -19,7 +19,9 @@ B members — each its own grains, templates, initial state, walls and material 
 * **Per member**: rest detection (`Rest`, as `run`), step limits, NaN and runaway reports
   naming the member and the grain, host rebuilds of a stale list. A member that finished
   (at rest, or its steps done) is *masked*: it takes no step, but under `vmap` its lanes
-  still cost the work of a step while any member runs.
+  still cost the work of a step while any member runs — until half the batch has finished,
+  when the batch is cut to the members still running (``compact``; one compile per cut, at
+  most log2 B of them).
 * **Overflow** of any member's buffer grows that member's buffers (loudly, as `run`); the
   batch adopts the new maxima and redoes the chunk for every member from its start, so no
   contact is ever dropped.
@@ -87,6 +89,8 @@ class BatchInfo:
     padded_grains: int = 0
     devices: int = 1
     """devices the batch axis was split over."""
+    compactions: list = dataclasses.field(default_factory=list)
+    """the batch sizes the batch was cut to when half its members had finished (`compact`)."""
     bytes_per_member: int = 0
     """device memory of a member's arrays (state, contacts, templates, params, neighbour
     list) at the end, bytes (the program's temporaries come on top)."""
@@ -126,7 +130,7 @@ class BatchBroadPhase:
     and buffer capacities (`harmonize`)."""
 
     def __init__(self, templates: list, *, skin: float, domain, capacities=None,
-                 node_skin: float | None = None, verbose: bool = False):
+                 node_skin: float | None = None, compact: bool = True, verbose: bool = False):
         r_cut = max(float(np.max(np.asarray(t.culling_radius))) for t in templates)
         self.members = [BroadPhase(t, skin=skin, capacities=capacities, domain=domain,
                                    cutoff_radius=r_cut, node_skin=node_skin, verbose=verbose)
@@ -202,7 +206,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
               rest: Rest | None = Rest(), max_steps: int = 10**6, chunk: int = 500,
               skin: float | None = None, capacities: Capacities | None = None,
               checks: Checks = Checks(), devices=None, domain=None, progress=None,
-              node_skin: float | None = None, verbose: bool = False):
+              node_skin: float | None = None, compact: bool = True, verbose: bool = False):
     """Run B independent simulations as one batch; returns ([B] states, BatchInfo).
 
     Args:
@@ -218,6 +222,10 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
       domain: (lo, hi) a box holding every member's grains (default: the union of the
         members' walls' enclosed domains and grain extents); the common cell box.
       progress: called after each chunk with a dict (chunk, steps [B], done members).
+      compact: when half the batch's slots or more hold finished members, continue with the
+        others alone (a smaller batch: one more compile; the numbers agree to round-off,
+        XLA compiling another batch size its own way). False:
+        finished members stay in the batch, masked, to the end.
       node_skin: the node lists' extra culling margin, m (default: each member's
         `BroadPhase` rule, as its own `run`).
         A node list that any member needs rebuilt is rebuilt for all (the vmap's lanes), so a
@@ -294,7 +302,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
     P_eval = P.replace(dt=jnp.zeros_like(P.dt))
     dtype = states[0].x.dtype
 
-    def rebuild_all(S_host):
+    def rebuild_first(S_host):
         nonlocal C
         cs = [bbp.build(b, S_host[b], prm[b], old=batching.member(C, b))
               for b in range(n_total)]
@@ -303,7 +311,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
     def grow(out_contacts) -> bool:
         needs = jax.device_get(out_contacts.needs)
         grew = False
-        for b in range(n_total):
+        for b in range(len(bbp.members)):
             need = {k: int(np.asarray(getattr(needs, k))[b]) for k in BUFFERS}
             grew |= bbp.members[b].grow(need)
         return grew
@@ -314,7 +322,7 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
                                 put(bbp.device_carry()), guard0, n=chunk)
         if not grow(first.contacts):
             break
-        rebuild_all(states)
+        rebuild_first(states)
     S = S.replace(force=first.state.force, torque=first.state.torque)
     host_first = jax.device_get((first.forces, first.depth, first.ke))
     m_all = [np.asarray(t.mass)[np.asarray(s.template)] for t, s in zip(tpl, states)]
@@ -346,86 +354,119 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
     G = put(batching.stack(guards, "guards"))
     status0 = RunStatus.STEPS_DONE if rest is None else RunStatus.NOT_AT_REST
     infos = [RunInfo(status=status0) for _ in range(B)]
-    steps = np.zeros(n_total, np.int64)
-    consecutive = np.zeros(n_total, np.int64)
-    finished = np.zeros(n_total, bool)
-    finished[B:] = True
+    steps = np.zeros(B, np.int64)
+    consecutive = np.zeros(B, np.int64)
+    finished = np.zeros(B, bool)
+    # slot b of the batch holds member who[b] (-1: a copy that pads B to the devices), whose
+    # data are those of member src[b]
+    who = list(range(B)) + [-1] * (n_total - B)
+    src = list(range(B)) + [0] * (n_total - B)
+    final = [None] * B
     binfo = BatchInfo(members=infos, n_grains=n_own, padded_grains=n_max, devices=n_dev)
+    take = lambda tree, idx: jax.tree_util.tree_map(lambda a: a[np.asarray(idx)], tree)
+
+    def rebuild_all(S_host):
+        nonlocal C
+        cs = [bbp.build(b, S_host[b], prm[src[b]], old=batching.member(C, b))
+              for b in range(len(who))]
+        C = put(batching.stack(bbp.harmonize(S_host, [prm[k] for k in src], cs),
+                               "contact lists"))
+
     while not finished.all():
-        lim = np.where(finished, 0, np.minimum(chunk, limit - steps)).astype(np.int32)
+        live = [b for b, m in enumerate(who) if m >= 0 and not finished[m]]
+        if compact and len(live) <= len(who) // 2 and len(who) > n_dev:
+            # half the slots or more hold finished members: keep the others (one compile of
+            # the smaller batch instead of masked lanes until the end)
+            for b, m in enumerate(who):
+                if m >= 0 and finished[m] and final[m] is None:
+                    final[m] = batching.member(S, b)
+            keep = live + [live[0]] * (-(-len(live) // n_dev) * n_dev - len(live))
+            S, C, T, P, G = (put(take(tree, keep)) for tree in (S, C, T, P, G))
+            bbp.members = [bbp.members[b] for b in keep]
+            src = [src[b] for b in keep]
+            who = [who[b] for b in live] + [-1] * (len(keep) - len(live))
+            binfo.compactions.append(len(keep))
+        lim = np.array([0 if m < 0 or finished[m] else min(chunk, limit - steps[m])
+                        for m in who], np.int32)
         out = run_chunk_batch(S, C, T, P, put(jnp.asarray(lim)), put(bbp.device_carry()), G,
                               n=chunk)
         binfo.chunks += 1
         if grow(out.contacts):
-            rebuild_all([batching.member(S, b) for b in range(n_total)])
+            rebuild_all([batching.member(S, b) for b in range(len(who))])
             binfo.redone_chunks += 1
             continue
         host = jax.device_get({"done": out.done, "ke": out.ke, "unb": out.unbalanced,
                                "rebuilt": out.rebuilt, "stale": out.contacts.stale,
                                "rw": out.runaway._asdict(), "x": out.state.x, "v": out.state.v,
                                "w": out.state.w, "q": out.state.orientation})
-        for b in range(B):
+        for b, m in enumerate(who):
+            if m < 0:
+                continue
             bad = ~(np.isfinite(host["x"][b]).all(-1) & np.isfinite(host["v"][b]).all(-1)
                     & np.isfinite(host["w"][b].reshape(n_max, -1)).all(-1)
                     & np.isfinite(host["q"][b].reshape(n_max, -1)).all(-1))
             if bad.any():
                 raise FloatingPointError(
-                    f"NaN/Inf in batch member {b}, grain {int(np.flatnonzero(bad)[0])}, after "
-                    f"step {int(steps[b] + host['done'][b])}")
+                    f"NaN/Inf in batch member {m}, grain {int(np.flatnonzero(bad)[0])}, after "
+                    f"step {int(steps[m] + host['done'][b])}")
             rw = {k: v[b] for k, v in host["rw"].items()}
             if rw["tripped"]:
                 sb = batching.member(out.state, b)
-                raise RunawayError(f"batch member {b}: " + _runaway_message(
-                    rw, int(steps[b] + host["done"][b]), tpl[b], prm[b], sb, checks),
-                    state=sb, step=int(steps[b] + host["done"][b]), grain=int(rw["grain"]),
+                raise RunawayError(f"batch member {m}: " + _runaway_message(
+                    rw, int(steps[m] + host["done"][b]), tpl[m], prm[m], sb, checks),
+                    state=sb, step=int(steps[m] + host["done"][b]), grain=int(rw["grain"]),
                     details={k: np.asarray(v).item() for k, v in rw.items()})
         S, C = out.state, out.contacts
         nbrs = out.nbrs
-        for b in range(n_total):
+        for b in range(len(who)):
             bbp.members[b].accept(batching.member(nbrs, b))
-        for b in range(B):
-            info, done = infos[b], int(host["done"][b])
+        for b, m in enumerate(who):
+            if m < 0 or finished[m]:
+                continue
+            info, done = infos[m], int(host["done"][b])
             info.max_move = max(info.max_move, float(host["rw"]["max_move"][b]))
             info.max_energy_ratio = max(info.max_energy_ratio, float(host["rw"]["max_ratio"][b]))
-            if finished[b]:
-                continue
-            steps[b] += done
-            info.steps = int(steps[b])
+            steps[m] += done
+            info.steps = int(steps[m])
             info.rebuilds += int(host["rebuilt"][b])
             ke = host["ke"][b]
             info.ke_history.extend(ke[:done].tolist())
             ke_now = float(ke[-1])
             if rest is not None:
                 unb = None
-                if ke_now < ke_thr[b] and done > 0:
+                if ke_now < ke_thr[m] and done > 0:
                     unb = float(host["unb"][b])
-                    if unb < rests[b].unbalanced_threshold:
-                        consecutive[b] += 1
-                        if consecutive[b] >= rests[b].checks:
+                    if unb < rests[m].unbalanced_threshold:
+                        consecutive[m] += 1
+                        if consecutive[m] >= rests[m].checks:
                             info.status = RunStatus.AT_REST
                     else:
-                        consecutive[b] = 0
+                        consecutive[m] = 0
                 else:
-                    consecutive[b] = 0
+                    consecutive[m] = 0
                 info.unbalanced_history.append(float("nan") if unb is None else unb)
-            if info.status is RunStatus.AT_REST or steps[b] >= limit:
-                finished[b] = True
-                info.forces = _unpad_forces(batching.member(out.forces, b), n_own[b])
-        stale = [b for b in range(n_total) if host["stale"][b] and not finished[b]]
+            if info.status is RunStatus.AT_REST or steps[m] >= limit:
+                finished[m] = True
+                info.forces = _unpad_forces(batching.member(out.forces, b), n_own[m])
+        stale = [b for b, m in enumerate(who) if m >= 0 and host["stale"][b] and not finished[m]]
         if stale:  # rebuilds the chunk could not do (a buffer must grow, a grain left the box)
-            S_host = [batching.member(S, b) for b in range(n_total)]
-            cs = [batching.member(C, b) for b in range(n_total)]
+            S_host = [batching.member(S, b) for b in range(len(who))]
+            cs = [batching.member(C, b) for b in range(len(who))]
             for b in stale:
-                cs[b] = bbp.build(b, S_host[b], prm[b], old=cs[b])
-                infos[b].rebuilds += 1
-            C = put(batching.stack(bbp.harmonize(S_host, prm, cs), "contact lists"))
+                cs[b] = bbp.build(b, S_host[b], prm[src[b]], old=cs[b])
+                infos[who[b]].rebuilds += 1
+            C = put(batching.stack(bbp.harmonize(S_host, [prm[k] for k in src], cs),
+                                   "contact lists"))
         if progress is not None:
-            progress({"chunk": binfo.chunks, "steps": steps[:B].tolist(),
-                      "done_members": int(finished[:B].sum()), "members": B})
-    out_states = [_unpad_state(batching.member(S, b), n_own[b]) for b in range(B)]
+            progress({"chunk": binfo.chunks, "steps": steps.tolist(),
+                      "done_members": int(finished.sum()), "members": B})
+    for b, m in enumerate(who):
+        if m >= 0 and final[m] is None:
+            final[m] = batching.member(S, b)
+    out_states = [_unpad_state(final[m], n_own[m]) for m in range(B)]
     binfo.capacities = bbp.capacities
     leaves = jax.tree_util.tree_leaves((S, C, T, P, bbp.device_carry()))
-    binfo.bytes_per_member = int(sum(a.nbytes for a in leaves) // n_total)
+    binfo.bytes_per_member = int(sum(a.nbytes for a in leaves) // len(who))
     binfo.wall_time_s = time.perf_counter() - t0
     for info in infos:
         info.capacities = binfo.capacities

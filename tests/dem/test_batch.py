@@ -119,6 +119,17 @@ def test_members_rest_on_their_own_and_errors_name_the_member():
         assert abs(up - mass.sum() * 9.81) < 0.05 * mass.sum() * 9.81
     # the two members need different step counts: each stopped at its own rest
     assert info.members[0].steps != info.members[1].steps
+    # when the first came to rest the batch was cut to the other (compact); kept in the batch,
+    # masked, to the end, the numbers agree to round-off: XLA compiles a batch of 1 and of 2
+    # differently (measured 1.8e-15 m; 1e-12 m allowed), and the rest comes at the same step
+    assert info.compactions == [1]
+    kept, info2 = run_batch(states, tpls, prms, max_steps=20000, rest=rest, chunk=500,
+                            skin=SKIN, compact=False)
+    assert info2.compactions == []
+    for b in range(2):
+        assert info2.members[b].steps == info.members[b].steps
+        np.testing.assert_allclose(np.asarray(kept[b].x), np.asarray(out[b].x), rtol=0,
+                                   atol=1e-12)
     # an initial overlap in member 1 is reported for member 1
     bad = states[1].replace(x=states[1].x.at[1].set(states[1].x[0]))
     with pytest.raises(ValueError, match="batch member 1"):
