@@ -85,11 +85,11 @@ stage bench_dem_3d 80 "$D" "$PY" -m benchmarks.bench_dem --dim 3 --n $N3 --dtype
 
 # 4. bench_yade, granjax side
 # shellcheck disable=SC2086
-stage bench_yade 130 "$OUT/bench_yade.log" "$PY" -m benchmarks.bench_yade --skip-yade --settle \
+stage bench_yade 110 "$OUT/bench_yade.log" "$PY" -m benchmarks.bench_yade --skip-yade --settle \
   --n $YN --shapes $YSHAPES --cases $YCASES --steps $YSTEPS --repeat $YREP \
   --out "$OUT/bench_yade.jsonl"
 # 5. bench_batch (the batch sizes of docs/benchmarks.md; B = 64 last: cut first by the cap)
-if [ "$DRY" = 1 ]; then BARGS="--quick"; else BARGS="--dim 2 --n 200 --batches 1 4 16 64 --steps 200 --dtype float32"; fi
+if [ "$DRY" = 1 ]; then BARGS="--quick"; else BARGS="--dim 2 --n 200 --batches 1 4 16 64 --steps 200 --dtype float32 --repeat 1"; fi
 # shellcheck disable=SC2086
-stage bench_batch 100 "$OUT/bench_batch.log" "$PY" -m benchmarks.bench_batch $BARGS
+stage bench_batch 120 "$OUT/bench_batch.log" "$PY" -m benchmarks.bench_batch $BARGS
 echo "done; files under $OUT" | tee -a "$S"
