@@ -13,8 +13,9 @@ from granjax.design.fire import FireParams, FireState, fire_init, fire_run, fire
 from granjax.design.jam import JamSetup, Jammed, jam
 from granjax.design.measures import measures
 from granjax.design.optimize import Objective, OptResult, Space, fit_gp, optimize
-from granjax.design.surrogate import PackingSurrogate, PluviationSamples, sample_pluviations
+from granjax.design.surrogate import (PackingSurrogate, PluviationSamples, pluviation_space,
+                                      sample_pluviations)
 
 __all__ = ["FireParams", "FireState", "JamSetup", "Jammed", "Objective", "OptResult",
            "PackingSurrogate", "PluviationSamples", "Space", "fire_init", "fire_run", "fire_step",
-           "fit_gp", "jam", "measures", "optimize", "sample_pluviations"]
+           "fit_gp", "jam", "measures", "optimize", "pluviation_space", "sample_pluviations"]

@@ -62,6 +62,9 @@ class Space:
     """θ [k] → dict of measures (jnp scalars; differentiable where the method needs it)."""
     lower: np.ndarray
     upper: np.ndarray
+    differentiable: bool = True
+    """False: ``evaluate`` has no gradient (e.g. pluviation, `design.surrogate.pluviation_space`);
+    the gradient method refuses it."""
 
     def __post_init__(self):
         self.lower = np.atleast_1d(np.asarray(self.lower, float))
@@ -295,6 +298,10 @@ def optimize(objective: Objective, space: Space, *, method: str = "gradient", bu
         raise ValueError(f"optimize: budget must be >= 1, got {budget}")
     tracker = _Tracker(objective, space, method)
     if method == "gradient":
+        if not space.differentiable:
+            raise ValueError("optimize: method 'gradient' needs a differentiable space; this "
+                             "one's evaluate has no gradient (pluviation is random over seeds): "
+                             "use 'ga' or 'surrogate', or a PackingSurrogate's expected()")
         _gradient(objective, space, theta0=theta0, budget=budget, learning_rate=learning_rate,
                   tracker=tracker)
     elif method == "ga":

@@ -11,6 +11,9 @@ the parameter box, each mean's squared standard error entered as a known noise v
 expectation — and ``surrogate.expected(theta, "phi")`` is a scalar that `jax.grad` and optax
 differentiate.
 
+`pluviation_space` makes the same protocol a `granjax.design.optimize.Space` (one evaluation =
+one shape pluviated with every seed as a batch), for the GA and surrogate optimisers.
+
 θ is any continuous shape input with a family θ → `GrainTemplates` (a canonical shape's
 parameters, (R, C, A) through clones, a latent vector through the decoder); the surrogate works
 in the box [lower, upper] scaled to the unit cube.
@@ -138,3 +141,34 @@ class PackingSurrogate:
         if measure not in self.models:
             raise KeyError(f"PackingSurrogate has no model of {measure!r} (has {sorted(self.models)})")
         return self.models[measure](self._unit(theta)[None])[0][0]
+
+
+def pluviation_space(family, lower, upper, *, seeds, counts, setup, rve_diameter: float = 50.0):
+    """A `granjax.design.optimize.Space` whose evaluation of θ is the thesis protocol: the
+    shape ``family(θ)`` pluviated with every seed of ``seeds`` as one batch
+    (`pluviate_batch`), measured in the RVE. The measures are the means over the seeds with a
+    finite value ("phi", "Z"), their sample standard deviations ("phi_std", "Z_std") and the
+    count of seeds at rest ("at_rest"). Not differentiable: optimise it by "ga" or
+    "surrogate" (each evaluation is a full batch of pluviations)."""
+    from granjax.design.optimize import Space
+    from granjax.packing.batch import pluviate_batch
+
+    seeds = [int(s) for s in seeds]
+
+    def evaluate(theta):
+        th = np.atleast_1d(np.asarray(theta, np.float64))
+        tpl = family(th if th.size > 1 else float(th[0]))
+        pks = pluviate_batch(tpl, list(counts), seeds, setup=setup)
+        out = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ms = [pk.measure(rve_diameter=rve_diameter) for pk in pks]
+            for name in MEASURES:
+                v = np.array([m[name] for m in ms], np.float64)
+                v = v[np.isfinite(v)]
+                out[name] = float(v.mean()) if v.size else float("nan")
+                out[f"{name}_std"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
+        out["at_rest"] = float(sum(pk.reached_rest for pk in pks))
+        return out
+
+    return Space(evaluate=evaluate, lower=lower, upper=upper, differentiable=False)

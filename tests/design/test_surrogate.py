@@ -88,3 +88,28 @@ def test_sampled_pluviations_feed_the_surrogate():
         m, s = sur(a)["Z"]
         # at a sampled shape the model's mean lies within the seeds' spread (+ its own std)
         assert abs(float(m) - mean[i]) <= 3 * math.sqrt(sem2[i]) + 3 * float(s) + 1e-6
+
+
+def test_optimisers_search_the_pluviation_protocol():
+    """`pluviation_space`: one evaluation = one shape pluviated with every seed (a batch); the
+    surrogate optimiser searches it at a budget of 3 evaluations, the gradient method refuses."""
+    from granjax.design import Objective, optimize, pluviation_space
+    from granjax.design import shapes as fam
+
+    setup = Pluviation(box_height=None, box_width=9.0, per_row=4, spacing=2.2, speed=0.5,
+                       k_n=1.0e8, local_damping=0.3, max_steps=3000, checkpoint_every=3000,
+                       chunk=500, skin=0.25)
+    family = fam.ellipse(area=1.5, n_nodes=32, min_aspect=0.5, density=2650.0)
+    space = pluviation_space(family, [0.5], [0.9], seeds=[0, 1], counts=[10], setup=setup,
+                             rve_diameter=6.0)
+    res = optimize(Objective("Z", "max"), space, method="surrogate", budget=3, n_init=2, seed=0)
+    assert res.evaluations == 3 and len(res.history) == 3
+    for row in res.history:
+        assert 0.5 <= row["theta"][0] <= 0.9
+        m = row["measures"]
+        # a 2-seed mean of a frictional pile's Z, its spread, and how many seeds came to rest
+        assert 2.0 < m["Z"] < 6.0 and m["Z_std"] >= 0.0 and 0 <= m["at_rest"] <= 2
+    # the best is the largest Z seen
+    assert res.value == max(r["measures"]["Z"] for r in res.history)
+    with pytest.raises(ValueError, match="differentiable space"):
+        optimize(Objective("Z", "max"), space, method="gradient", budget=1)
