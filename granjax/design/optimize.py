@@ -8,7 +8,8 @@ An `Objective` maximises, minimises or targets one measure. Methods:
 * ``"gradient"``: optax (Adam) on θ through the implicit gradient, projected onto the box;
   each step is one forward jam + one adjoint solve (the jam warm-starts from the last one);
 * ``"ga"``: DEAP's real-coded GA in the box (blend crossover, Gaussian mutation,
-  tournament selection), fitness = a full evaluation per individual;
+  tournament selection), fitness = a full evaluation per individual, a generation's new
+  individuals handed to the space as one batch (`Space.evaluate_many`);
 * ``"surrogate"``: sample the box (a Sobol design), fit a Gaussian process (tinygp, RBF
   kernel with fitted length scales) to the evaluations, evaluate the maximiser of its upper
   confidence bound, refit, repeat (SPEC O3's loop).
@@ -65,6 +66,9 @@ class Space:
     differentiable: bool = True
     """False: ``evaluate`` has no gradient (e.g. pluviation, `design.surrogate.pluviation_space`);
     the gradient method refuses it."""
+    evaluate_batch: Callable | None = None
+    """θs [m, k] → [m] dicts of measures in one call (e.g. one batched engine run); the GA
+    evaluates each generation's new individuals with it. None: ``evaluate`` one by one."""
 
     def __post_init__(self):
         self.lower = np.atleast_1d(np.asarray(self.lower, float))
@@ -78,6 +82,19 @@ class Space:
 
     def clip(self, theta):
         return np.clip(np.asarray(theta, float), self.lower, self.upper)
+
+    def evaluate_many(self, thetas) -> list:
+        """[m] dicts of measures of θs [m, k]: one `evaluate_batch` call, or `evaluate` each."""
+        thetas = [np.asarray(t, float) for t in thetas]
+        if not thetas:
+            return []
+        if self.evaluate_batch is not None:
+            out = list(self.evaluate_batch(np.stack(thetas)))
+            if len(out) != len(thetas):
+                raise ValueError(f"Space.evaluate_batch returned {len(out)} results for "
+                                 f"{len(thetas)} parameter vectors")
+            return out
+        return [self.evaluate(jnp.asarray(t)) for t in thetas]
 
 
 @dataclass
@@ -148,7 +165,8 @@ def _gradient(objective, space, *, theta0, budget, learning_rate, tracker):
 def _ga(objective, space, *, budget, population, seed, sigma, tracker):
     """DEAP's operators on real vectors in the box: blend crossover (α = 0.5), Gaussian
     mutation (σ × the box width, each coordinate with probability 1/k), tournament selection
-    (size 3), (μ + λ) survival; each new individual costs one evaluation, a revisited θ none."""
+    (size 3), (μ + λ) survival; each new individual costs one evaluation, a revisited θ none;
+    a generation's new individuals are evaluated as one batch (`Space.evaluate_many`)."""
     from deap import base, creator, tools
 
     if not hasattr(creator, "GranjaxDesignFitness"):
@@ -158,20 +176,29 @@ def _ga(objective, space, *, budget, population, seed, sigma, tracker):
     width = space.upper - space.lower
     seen = {}
 
-    def evaluate(ind):
-        key = tuple(np.round(ind, 12))
-        if key not in seen:
-            seen[key] = tracker.record(list(ind), space.evaluate(jnp.asarray(list(ind))))
-        ind.fitness.values = (seen[key],)
+    def evaluate(inds):
+        """Fitness of every individual: the unseen ones (in order, as many as the budget has
+        left; the rest get none) evaluated as one batch (`Space.evaluate_many`)."""
+        todo, keys = [], []
+        for ind in inds:
+            key = tuple(np.round(ind, 12))
+            if key not in seen and key not in keys and \
+                    len(tracker.history) + len(todo) < budget:
+                todo.append(ind)
+                keys.append(key)
+        for ind, key, m in zip(todo, keys, space.evaluate_many([list(i) for i in todo])):
+            seen[key] = tracker.record(list(ind), m)
+        for ind in inds:
+            key = tuple(np.round(ind, 12))
+            if key in seen:
+                ind.fitness.values = (seen[key],)
 
     def fresh(values):
         return creator.GranjaxDesignIndividual(list(space.clip(values)))
 
     pop = [fresh(space.lower + width * np.asarray([random.random() for _ in range(space.dim)]))
            for _ in range(population)]
-    for ind in pop:
-        if len(tracker.history) < budget:
-            evaluate(ind)
+    evaluate(pop)
     pop = [ind for ind in pop if ind.fitness.valid]
     while len(tracker.history) < budget:
         parents = [creator.GranjaxDesignIndividual(p) for p in tools.selTournament(pop, len(pop), 3)]
@@ -180,10 +207,9 @@ def _ga(objective, space, *, budget, population, seed, sigma, tracker):
         children = []
         for c in parents:
             tools.mutGaussian(c, 0.0, list(sigma * width), 1.0 / space.dim)
-            c = fresh(c)
-            if len(tracker.history) < budget or tuple(np.round(c, 12)) in seen:
-                evaluate(c)
-                children.append(c)
+            children.append(fresh(c))
+        evaluate(children)
+        children = [c for c in children if c.fitness.valid]
         pop = sorted(pop + children, key=lambda i: i.fitness.values[0])[:population]
 
 

@@ -149,26 +149,41 @@ def pluviation_space(family, lower, upper, *, seeds, counts, setup, rve_diameter
     (`pluviate_batch`), measured in the RVE. The measures are the means over the seeds with a
     finite value ("phi", "Z"), their sample standard deviations ("phi_std", "Z_std") and the
     count of seeds at rest ("at_rest"). Not differentiable: optimise it by "ga" or
-    "surrogate" (each evaluation is a full batch of pluviations)."""
+    "surrogate" (each evaluation is a full batch of pluviations; the GA's generation, every
+    new individual × every seed, is one batch: ``evaluate_batch``)."""
     from granjax.design.optimize import Space
     from granjax.packing.batch import pluviate_batch
 
     seeds = [int(s) for s in seeds]
 
-    def evaluate(theta):
+    def shape(theta):
         th = np.atleast_1d(np.asarray(theta, np.float64))
-        tpl = family(th if th.size > 1 else float(th[0]))
-        pks = pluviate_batch(tpl, list(counts), seeds, setup=setup)
+        return family(th if th.size > 1 else float(th[0]))
+
+    def summary(pks):
         out = {}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             ms = [pk.measure(rve_diameter=rve_diameter) for pk in pks]
-            for name in MEASURES:
-                v = np.array([m[name] for m in ms], np.float64)
-                v = v[np.isfinite(v)]
-                out[name] = float(v.mean()) if v.size else float("nan")
-                out[f"{name}_std"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
+        for name in MEASURES:
+            v = np.array([m[name] for m in ms], np.float64)
+            v = v[np.isfinite(v)]
+            out[name] = float(v.mean()) if v.size else float("nan")
+            out[f"{name}_std"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
         out["at_rest"] = float(sum(pk.reached_rest for pk in pks))
         return out
 
-    return Space(evaluate=evaluate, lower=lower, upper=upper, differentiable=False)
+    def evaluate(theta):
+        return summary(pluviate_batch(shape(theta), list(counts), seeds, setup=setup))
+
+    def evaluate_batch(thetas):
+        """Every θ × every seed as one batch (a GA generation in one engine run)."""
+        tpls = [shape(th) for th in thetas]
+        members = [(t, s) for t in tpls for s in seeds]
+        pks = pluviate_batch([t for t, _ in members], [list(counts)] * len(members),
+                             [s for _, s in members], setup=setup)
+        k = len(seeds)
+        return [summary(pks[i * k:(i + 1) * k]) for i in range(len(tpls))]
+
+    return Space(evaluate=evaluate, lower=lower, upper=upper, differentiable=False,
+                 evaluate_batch=evaluate_batch)

@@ -113,3 +113,36 @@ def test_optimisers_search_the_pluviation_protocol():
     assert res.value == max(r["measures"]["Z"] for r in res.history)
     with pytest.raises(ValueError, match="differentiable space"):
         optimize(Objective("Z", "max"), space, method="gradient", budget=1)
+
+
+def test_a_ga_generation_is_one_batch_of_pluviations(monkeypatch):
+    """The GA's first generation (3 shapes × 2 seeds) is one `pluviate_batch` call of 6
+    packings, and each individual's measures are its own seeds' (the batch is cut back)."""
+    import granjax.packing.batch as pb
+    from granjax.design import Objective, optimize, pluviation_space
+    from granjax.design import shapes as fam
+
+    calls = []
+    real = pb.pluviate_batch
+
+    def counting(shapes, counts, seeds, **kw):
+        calls.append(len(seeds))
+        return real(shapes, counts, seeds, **kw)
+
+    monkeypatch.setattr(pb, "pluviate_batch", counting)
+    setup = Pluviation(box_height=None, box_width=9.0, per_row=4, spacing=2.2, speed=0.5,
+                       k_n=1.0e8, local_damping=0.3, max_steps=2000, checkpoint_every=2000,
+                       chunk=500, skin=0.25)
+    family = fam.ellipse(area=1.5, n_nodes=32, min_aspect=0.5, density=2650.0)
+    space = pluviation_space(family, [0.5], [0.9], seeds=[0, 1], counts=[10], setup=setup,
+                             rve_diameter=6.0)
+    res = optimize(Objective("Z", "max"), space, method="ga", budget=3, population=3, seed=1)
+    assert calls == [6]  # one batch: 3 individuals x 2 seeds
+    assert res.evaluations == 3
+    # an individual evaluated alone (its own batch of 2 seeds) gives the numbers the batch gave
+    # it, to round-off amplified by the packings' contacts (the buffers and skin differ)
+    row = res.history[0]
+    alone = space.evaluate(row["theta"])
+    assert calls == [6, 2]
+    assert alone["at_rest"] == row["measures"]["at_rest"]
+    assert alone["Z"] == pytest.approx(row["measures"]["Z"], abs=0.3)
