@@ -10,6 +10,12 @@ chunk and the node-list rebuild of the narrow phase would then run at every step
 reduces the predicate over the batch axis (``psum``): the branch is taken, for every member,
 when any member needs it, and each member keeps the branch's result only where its own
 predicate holds (a ``where``). Outside a batch it is `jax.lax.cond`, unchanged.
+
+A rule for code traced under `batch_axis`: it must not call a function that is itself
+``jax.jit``-compiled and also called outside a batch. Such a function's trace would be cached
+with the batch's ``psum`` in it, and a later call outside the batch would reuse that trace.
+Nothing on the step's path is (the engine's public jitted evaluations are called from the
+host only).
 """
 
 from __future__ import annotations

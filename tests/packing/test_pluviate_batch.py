@@ -46,3 +46,24 @@ def test_batch_inputs_are_checked_per_member():
                        setup=SETUP)  # member 1's grains are wider than the gas spacing
     with pytest.raises(ValueError, match="2 shapes for 3 members"):
         pluviate_batch([gs.disk(0.8, n_nodes=32)] * 2, [4], [0, 1, 2], setup=SETUP)
+
+
+def test_automatic_batch_size_is_bounded_by_memory_and_platform(monkeypatch):
+    from granjax.packing import sweep
+
+    tpl = gs.disk(0.8, n_nodes=32)
+    small = sweep.member_bytes(tpl, 100, 2)
+    assert sweep.member_bytes(tpl, 1000, 2) > 5 * small  # grows with the grain count
+    members = [sweep.SweepMember(key=k, templates=tpl, counts=[100], seed=k) for k in range(20)]
+    # a CPU with plenty of memory: capped at MAX_AUTO_BATCH["cpu"]
+    monkeypatch.setattr(sweep, "device_memory_bytes", lambda: ("cpu", 64 * 2**30))
+    assert sweep.batch_size_for(members, 2) == sweep.MAX_AUTO_BATCH["cpu"]
+    # a GPU: as many as a quarter of its memory holds, at most the members there are
+    monkeypatch.setattr(sweep, "device_memory_bytes", lambda: ("gpu", 80 * 2**30))
+    assert sweep.batch_size_for(members, 2) == 20
+    fit = int(sweep.MEMORY_SHARE * 2**30 // small)
+    monkeypatch.setattr(sweep, "device_memory_bytes", lambda: ("gpu", 2**30))
+    assert sweep.batch_size_for(members, 2) == max(1, min(fit, 20))
+    # too little memory for even one: still 1 (the run itself then says what does not fit)
+    monkeypatch.setattr(sweep, "device_memory_bytes", lambda: ("gpu", 1))
+    assert sweep.batch_size_for(members, 2) == 1
