@@ -223,13 +223,13 @@ def run_batch(states, templates, params, *, n_steps: int | None = None,
         members' walls' enclosed domains and grain extents); the common cell box.
       progress: called after each chunk with a dict (chunk, steps [B], done members).
       compact: when half the batch's slots or more hold finished members, continue with the
-        others alone (a smaller batch: one more compile; the numbers agree to round-off,
-        XLA compiling another batch size its own way). False:
-        finished members stay in the batch, masked, to the end.
+        others alone (a smaller batch: one more compile; the numbers agree to round-off, XLA
+        compiling another batch size its own way). False: finished members stay in the
+        batch, masked, to the end.
       node_skin: the node lists' extra culling margin, m (default: each member's
-        `BroadPhase` rule, as its own `run`).
-        A node list that any member needs rebuilt is rebuilt for all (the vmap's lanes), so a
-        batch gains from a larger one than a single run (benchmarks/bench_batch.py).
+        `BroadPhase` rule, as its own `run`). A node list that any member needs rebuilt is
+        rebuilt for all (the vmap's lanes); a 4× larger margin did not make a 3D batch
+        cheaper (benchmarks.md, "Batched packings").
 
     Returns the states unpadded (each member's own N) in input order; each member's
     `RunInfo.forces` holds the contact forces of its last step at the returned positions
