@@ -67,6 +67,12 @@ def stack(trees, what: str = "members"):
         if d != defs[0]:
             raise ValueError(f"cannot batch {what}: member {b}'s structure differs from member "
                              f"0's (static sizes or options differ):\n  {d}\n  vs {defs[0]}")
+    shapes0 = [jnp.shape(a) for a in jax.tree_util.tree_leaves(trees[0])]
+    for b, t in enumerate(trees[1:], 1):
+        for k, a in enumerate(jax.tree_util.tree_leaves(t)):
+            if jnp.shape(a) != shapes0[k]:
+                raise ValueError(f"cannot batch {what}: member {b}'s array {k} has shape "
+                                 f"{jnp.shape(a)}, member 0's {shapes0[k]}")
     return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
 
 

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from granjax import dem
+from granjax.dem import batching
 from granjax.design.cell import all_pairs, cell_contacts, first_capacities, grown, moved
 from granjax.design.enthalpy import Layout, enthalpy_terms, orientation, rotvec_quat  # noqa: F401
 from granjax.design.fire import FireParams, fire_init, fire_step
@@ -236,7 +237,6 @@ def _solver(layout: Layout, fire: FireParams, tol: tuple, rotations: bool):
         return moved(L * s, ori, L, ref["x_ref"], ref["ori_ref"], ref["cell_ref"], ref["radius"],
                      ref["r_max"], ref["skin"]) > ref["skin"]
 
-    @jax.jit
     def run(st, ref, steps):
         last = st.it + steps
 
@@ -248,16 +248,17 @@ def _solver(layout: Layout, fire: FireParams, tol: tuple, rotations: bool):
         def body(c):
             st, ref, n_reb = c
             go = stale(st, ref)
-            st, ref = jax.lax.cond(go, rebuild, lambda a, b: (a, b), st, ref)
+            # (`batching.cond`: branches stay branches when `jam_batch` vmaps the loop)
+            st, ref = batching.cond(go, rebuild, lambda a, b: (a, b), st, ref)
             # a rebuild that overflowed ends the call before its step (the host grows the buffer)
-            st = jax.lax.cond(ref["contacts"].overflow, lambda a: a,
-                              lambda a: fire_step(a, energy_and_force, _fire_of(fire, ref), ref), st)
+            st = batching.cond(ref["contacts"].overflow, lambda a: a,
+                               lambda a: fire_step(a, energy_and_force, _fire_of(fire, ref), ref),
+                               st)
             return st, ref, n_reb + go.astype(jnp.int32)
 
         st, ref, n_reb = jax.lax.while_loop(cond, body, (st, ref, jnp.zeros((), jnp.int32)))
         return st, ref, residual(st, ref), n_reb
 
-    @functools.partial(jax.jit, static_argnames="caps")
     def start(state, L, ref, caps):
         """The reference and FIRE state of a fresh build at (state, L) with buffers ``caps``."""
         contacts, image = cell_contacts(state, L, ref["templates"], ref["params"], ref["cand"],
@@ -269,7 +270,9 @@ def _solver(layout: Layout, fire: FireParams, tol: tuple, rotations: bool):
                         jnp.zeros((), state.x.dtype))
         return fire_init(q * scale, energy_and_force, _fire_of(fire, ref), ref), ref
 
-    return start, run
+    # compiled for `jam`; the plain functions for `jam_batch`, which vmaps and compiles them
+    return (functools.partial(jax.jit, static_argnames="caps")(start), jax.jit(run),
+            (start, run))
 
 
 def _check_cell(L: float, r_max: float, skin: float, n: int, d: int, when: str) -> None:
@@ -349,43 +352,10 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
     cell, rebuilds).
     """
     t0 = time.perf_counter()
-    d = templates.dim
-    if init is None:
-        if key is None:
-            raise ValueError("jam needs a key (random start) or init (a Jammed to start from)")
-        x, ori, template, L = random_start(templates, counts, setup, key)
-        state = dem.init_state(x, templates, orientation=ori, template=template)
-    else:
-        state, L = init.state, float(init.cell)
-        if tuple(np.asarray(counts).tolist()) != tuple(init.counts):
-            raise ValueError(f"init was jammed with counts {list(init.counts)}, not {list(counts)}")
-        if init.state.dim != d:
-            raise ValueError(f"init is {init.state.dim}-D but the templates are {d}-D")
-    counts = tuple(int(c) for c in np.asarray(counts).tolist())
-    n = state.n_grains
-    dtype = state.x.dtype
-    r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
-    skin = setup.skin if setup.skin is not None else 0.2 * r_mean
-    params = make_params(setup, d)
-    layout = Layout(n, d)
-    fire = _fire_params(setup, templates, r_mean, d)
-    r_max = float(np.max(np.asarray(templates.culling_radius)))
-    _check_cell(L, r_max, skin, n, d, "the start")
-    start, run = _solver(layout, dataclasses.replace(fire, dt_max=1.0, dt_start=1.0, dt_min=0.0),
-                         (setup.force_tol, setup.pressure_tol), setup.rotations)
-    cand = all_pairs(n)
-    state = state.replace(x=jnp.asarray(np.mod(np.asarray(state.x) / L, 1.0) * L, dtype))
-    Lj = jnp.asarray(L, dtype)
-    if capacities is None:
-        capacities = init.contacts.capacities if init is not None else None
-    caps = (capacities if capacities is not None
-            else first_capacities(state, Lj, templates, params, cand, skin))
-    base = {"templates": templates, "params": params, "cand": cand,
-            "radius": jnp.asarray(templates.culling_radius)[state.template],
-            "r_mean": jnp.asarray(r_mean, dtype), "pressure": jnp.asarray(setup.pressure, dtype),
-            "f_scale": jnp.asarray(_force_scale(setup, r_mean, d), dtype),
-            "free": layout.free(setup.rotations, dtype), "dt": _fire_arrays(fire, dtype),
-            "skin": jnp.asarray(skin, dtype), "r_max": jnp.asarray(r_max, dtype)}
+    prep = _prepare(templates, counts, setup, key, init, capacities)
+    start, run, _ = prep["solver"]
+    state, Lj, base, caps = prep["state"], prep["L"], prep["base"], prep["caps"]
+    layout, n, d, r_max, skin = prep["layout"], prep["n"], prep["d"], prep["r_max"], prep["skin"]
     st, ref = start(state, Lj, base, caps=caps)
     steps, rebuilds, growths = 0, 0, []
     res = np.full(3, np.inf)
@@ -422,6 +392,60 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
                 and res[2] < setup.pressure_tol:
             converged = True
             break
+    return _finish(prep, st, ref, res, steps, rebuilds, converged, t0)
+
+
+def _prepare(templates, counts, setup: JamSetup, key, init, capacities) -> dict:
+    """What a minimisation starts from (`jam`, `jam_batch`): the state (random start or
+    ``init``), the cell, the solver's shape-dependent reference ``base``, the buffers, the
+    compiled solver."""
+    d = templates.dim
+    if init is None:
+        if key is None:
+            raise ValueError("jam needs a key (random start) or init (a Jammed to start from)")
+        x, ori, template, L = random_start(templates, counts, setup, key)
+        state = dem.init_state(x, templates, orientation=ori, template=template)
+    else:
+        state, L = init.state, float(init.cell)
+        if tuple(np.asarray(counts).tolist()) != tuple(init.counts):
+            raise ValueError(f"init was jammed with counts {list(init.counts)}, not {list(counts)}")
+        if init.state.dim != d:
+            raise ValueError(f"init is {init.state.dim}-D but the templates are {d}-D")
+    counts = tuple(int(c) for c in np.asarray(counts).tolist())
+    n = state.n_grains
+    dtype = state.x.dtype
+    r_mean = float(np.mean(np.asarray(templates.radius)[np.asarray(state.template)]))
+    skin = setup.skin if setup.skin is not None else 0.2 * r_mean
+    params = make_params(setup, d)
+    layout = Layout(n, d)
+    fire = _fire_params(setup, templates, r_mean, d)
+    r_max = float(np.max(np.asarray(templates.culling_radius)))
+    _check_cell(L, r_max, skin, n, d, "the start")
+    solver = _solver(layout, dataclasses.replace(fire, dt_max=1.0, dt_start=1.0, dt_min=0.0),
+                     (setup.force_tol, setup.pressure_tol), setup.rotations)
+    cand = all_pairs(n)
+    state = state.replace(x=jnp.asarray(np.mod(np.asarray(state.x) / L, 1.0) * L, dtype))
+    Lj = jnp.asarray(L, dtype)
+    if capacities is None:
+        capacities = init.contacts.capacities if init is not None else None
+    caps = (capacities if capacities is not None
+            else first_capacities(state, Lj, templates, params, cand, skin))
+    base = {"templates": templates, "params": params, "cand": cand,
+            "radius": jnp.asarray(templates.culling_radius)[state.template],
+            "r_mean": jnp.asarray(r_mean, dtype), "pressure": jnp.asarray(setup.pressure, dtype),
+            "f_scale": jnp.asarray(_force_scale(setup, r_mean, d), dtype),
+            "free": layout.free(setup.rotations, dtype), "dt": _fire_arrays(fire, dtype),
+            "skin": jnp.asarray(skin, dtype), "r_max": jnp.asarray(r_max, dtype)}
+    return {"state": state, "L": Lj, "base": base, "caps": caps, "layout": layout, "n": n,
+            "d": d, "r_max": r_max, "skin": skin, "dtype": dtype, "params": params,
+            "cand": cand, "counts": counts, "templates": templates, "setup": setup,
+            "solver": solver}
+
+
+def _finish(prep, st, ref, res, steps, rebuilds, converged, t0) -> Jammed:
+    """The `Jammed` of a minimisation's last FIRE state and reference."""
+    layout, d, dtype, setup = prep["layout"], prep["d"], prep["dtype"], prep["setup"]
+    templates, params, cand, skin = prep["templates"], prep["params"], prep["cand"], prep["skin"]
     s, a, ell = layout.unpack(st.q / ref["scale"])
     L = float(ref["cell_ref"] * jnp.exp(ell))
     state = ref["state"].replace(x=jnp.asarray(L * np.mod(np.asarray(s), 1.0), dtype),
@@ -440,8 +464,8 @@ def jam(templates, counts, *, setup: JamSetup, key=None, init: Jammed | None = N
         log.warning("jam: not converged in %d steps (residuals %s)", steps, residual)
     return Jammed(state=state, cell=L, templates=templates, params=params, setup=setup,
                   contacts=contacts, image=image, steps=steps, converged=converged,
-                  residual=residual, wall_time_s=time.perf_counter() - t0, counts=counts,
-                  rebuilds=rebuilds)
+                  residual=residual, wall_time_s=time.perf_counter() - t0,
+                  counts=prep["counts"], rebuilds=rebuilds)
 
 
 def reference_aux(jammed: Jammed, templates=None) -> dict:

@@ -173,6 +173,29 @@ def shape_design(cfg: ShapeDesignConfig, run, progress) -> dict[str, Any]:
                     keep.update(loss=loss, jammed=fn.last, theta=th)
             return out
 
+        def evaluate_batch(thetas):
+            # a GA generation: its new individuals jammed as one batch (`jam_batch`), each from
+            # the same random start as `fn`, with fn's buffer sizes to start from
+            from granjax.design.jam_batch import jam_batch
+
+            caps = None if fn.last is None else fn.last.contacts.capacities
+            packs = jam_batch([fam(jnp.reshape(jnp.asarray(th), ())) for th in thetas],
+                              [cfg.n_grains], setup=cfg.jam, key=key, capacities=caps)
+            out = []
+            for th, jm in zip(thetas, packs):
+                m = {k: float(v) for k, v in measures(jm).items()
+                     if not isinstance(v, dict) and np.ndim(v) == 0}
+                done[0] += 1
+                progress(done[0], total, f"{label}: θ = {float(np.ravel(th)[0]):.4f}, "
+                                         f"φ = {m['phi']:.4f}, Z = {m['Z']:.2f} (batch)")
+                if keep is not None:
+                    loss = float(objective.loss(m[cfg.measure]))
+                    if "loss" not in keep or loss < keep["loss"]:
+                        keep.update(loss=loss, jammed=jm, theta=float(np.ravel(th)[0]))
+                out.append(m)
+            return out
+
+        evaluate.batch = evaluate_batch
         return evaluate
 
     # the landscape: a brute-force scan on a grid of θ
@@ -189,7 +212,9 @@ def shape_design(cfg: ShapeDesignConfig, run, progress) -> dict[str, Any]:
             continue
         keep: dict = {}
         ev = evaluator(name, keep)
-        space = Space(ev, lower=[cfg.lower], upper=[cfg.upper])
+        # the GA hands each generation to the space as one batch of jams
+        space = Space(ev, lower=[cfg.lower], upper=[cfg.upper],
+                      evaluate_batch=ev.batch if name == "ga" else None)
         res = optimize(objective, space, method=name, budget=cfg.budget,
                        theta0=None if cfg.theta0 is None else [cfg.theta0],
                        learning_rate=cfg.learning_rate, population=cfg.population, seed=cfg.seed,
