@@ -90,18 +90,25 @@ def test_sampled_pluviations_feed_the_surrogate():
         assert abs(float(m) - mean[i]) <= 3 * math.sqrt(sem2[i]) + 3 * float(s) + 1e-6
 
 
-def test_optimisers_search_the_pluviation_protocol():
-    """`pluviation_space`: one evaluation = one shape pluviated with every seed (a batch); the
-    surrogate optimiser searches it at a budget of 3 evaluations, the gradient method refuses."""
-    from granjax.design import Objective, optimize, pluviation_space
+def _tiny_space(max_steps: int):
+    """Ellipses of area 1.5 m² (A in [0.5, 0.9], a fixed-grid family), 10 per packing, 2 seeds."""
+    from granjax.design import pluviation_space
     from granjax.design import shapes as fam
 
     setup = Pluviation(box_height=None, box_width=9.0, per_row=4, spacing=2.2, speed=0.5,
-                       k_n=1.0e8, local_damping=0.3, max_steps=3000, checkpoint_every=3000,
-                       chunk=500, skin=0.25)
+                       k_n=1.0e8, local_damping=0.3, max_steps=max_steps,
+                       checkpoint_every=max_steps, chunk=500, skin=0.25)
     family = fam.ellipse(area=1.5, n_nodes=32, min_aspect=0.5, density=2650.0)
-    space = pluviation_space(family, [0.5], [0.9], seeds=[0, 1], counts=[10], setup=setup,
-                             rve_diameter=6.0)
+    return pluviation_space(family, [0.5], [0.9], seeds=[0, 1], counts=[10], setup=setup,
+                            rve_diameter=6.0)
+
+
+def test_optimisers_search_the_pluviation_protocol():
+    """`pluviation_space`: one evaluation = one shape pluviated with every seed (a batch); the
+    surrogate optimiser searches it at a budget of 3 evaluations, the gradient method refuses."""
+    from granjax.design import Objective, optimize
+
+    space = _tiny_space(3000)
     res = optimize(Objective("Z", "max"), space, method="surrogate", budget=3, n_init=2, seed=0)
     assert res.evaluations == 3 and len(res.history) == 3
     for row in res.history:
@@ -119,8 +126,7 @@ def test_a_ga_generation_is_one_batch_of_pluviations(monkeypatch):
     """The GA's first generation (3 shapes × 2 seeds) is one `pluviate_batch` call of 6
     packings, and each individual's measures are its own seeds' (the batch is cut back)."""
     import granjax.packing.batch as pb
-    from granjax.design import Objective, optimize, pluviation_space
-    from granjax.design import shapes as fam
+    from granjax.design import Objective, optimize
 
     calls = []
     real = pb.pluviate_batch
@@ -130,12 +136,7 @@ def test_a_ga_generation_is_one_batch_of_pluviations(monkeypatch):
         return real(shapes, counts, seeds, **kw)
 
     monkeypatch.setattr(pb, "pluviate_batch", counting)
-    setup = Pluviation(box_height=None, box_width=9.0, per_row=4, spacing=2.2, speed=0.5,
-                       k_n=1.0e8, local_damping=0.3, max_steps=2000, checkpoint_every=2000,
-                       chunk=500, skin=0.25)
-    family = fam.ellipse(area=1.5, n_nodes=32, min_aspect=0.5, density=2650.0)
-    space = pluviation_space(family, [0.5], [0.9], seeds=[0, 1], counts=[10], setup=setup,
-                             rve_diameter=6.0)
+    space = _tiny_space(2000)
     res = optimize(Objective("Z", "max"), space, method="ga", budget=3, population=3, seed=1)
     assert calls == [6]  # one batch: 3 individuals x 2 seeds
     assert res.evaluations == 3
