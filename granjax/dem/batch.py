@@ -109,7 +109,8 @@ def _as_list(value, b: int, name: str) -> list:
     return [value] * b
 
 
-def _max_caps(caps) -> Capacities:
+def max_capacities(caps) -> Capacities:
+    """The elementwise maximum of `Capacities` (None and 0 alike: 0)."""
     return Capacities(**{k: max(int(getattr(c, k) or 0) for c in caps) for k in BUFFERS})
 
 
@@ -140,7 +141,7 @@ class BatchBroadPhase:
 
     @property
     def capacities(self) -> Capacities:
-        return _max_caps([bp.capacities for bp in self.members])
+        return max_capacities([bp.capacities for bp in self.members])
 
     def build(self, b: int, state, params, old=None) -> Contacts:
         return self.members[b].build(state, params, old=old, defer_lists=True)

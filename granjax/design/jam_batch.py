@@ -19,9 +19,8 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from granjax import dem
 from granjax.dem import batching
-from granjax.dem.batch import BATCH_AXIS
+from granjax.dem.batch import BATCH_AXIS, max_capacities
 from granjax.dem.contacts import BUFFERS
 from granjax.design.cell import grown
 from granjax.design.jam import JamSetup, Jammed, _check_cell, _finish, _prepare, orientation
@@ -43,10 +42,6 @@ def _programs(solver, caps):
         vrun = jax.jit(jax.vmap(member_run, in_axes=(0, 0, None), axis_name=BATCH_AXIS))
         _PROGRAMS[key] = (solver, vstart, vrun)  # (the solver kept alive: its id stays its own)
     return _PROGRAMS[key][1:]
-
-
-def _max_caps(caps) -> dem.Capacities:
-    return dem.Capacities(**{k: max(int(getattr(c, k) or 0) for c in caps) for k in BUFFERS})
 
 
 def jam_batch(templates, counts, *, setup: JamSetup, key, capacities=None,
@@ -72,7 +67,7 @@ def jam_batch(templates, counts, *, setup: JamSetup, key, capacities=None,
         raise ValueError("jam_batch: the members need different solvers (grain counts or "
                          "dimensions differ)")
     layout, n, d = preps[0]["layout"], preps[0]["n"], preps[0]["d"]
-    caps = capacities if capacities is not None else _max_caps([p["caps"] for p in preps])
+    caps = capacities if capacities is not None else max_capacities([p["caps"] for p in preps])
     base = batching.stack([p["base"] for p in preps], "templates (equal array shapes needed)")
     vstart, vrun = _programs(solver, caps)
     st, ref = vstart(batching.stack([p["state"] for p in preps]),
@@ -95,7 +90,7 @@ def jam_batch(templates, counts, *, setup: JamSetup, key, capacities=None,
         over = np.asarray(ref["contacts"].overflow)
         if over.any():  # grow every member's buffers, restart each at its current state
             needs = jax.device_get(ref["contacts"].needs)
-            caps = _max_caps([grown(caps, {k: int(np.asarray(getattr(needs, k))[b])
+            caps = max_capacities([grown(caps, {k: int(np.asarray(getattr(needs, k))[b])
                                            for k in BUFFERS}) for b in np.flatnonzero(over)]
                              + [caps])
             vstart, vrun = _programs(solver, caps)
